@@ -1,0 +1,98 @@
+"""dgql_envs: Gymnasium environments with noisy partial demo replay (Demonstration-Guided Q-Learning).
+
+Importing this package registers every ``DGQL/...`` id. Where the noisy replay happens:
+:mod:`dgql_envs.wrappers` (the reset logic) and :mod:`dgql_envs.replay` (stage arithmetic, noise).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
+from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
+from dgql_envs.replay import default_num_stages, noisy_action, replay_length
+from dgql_envs.wrappers import DemoReplayCurriculum, make_curriculum_env, make_replay_env
+
+__version__ = "0.1.0"
+
+#: Where the shipped demo sets live (the repository's ``demos/`` folder).
+DEMOS_DIR = Path(__file__).resolve().parent.parent / "demos"
+
+
+def shipped_demos(name: str) -> Path:
+    """Path of a demo set shipped in ``demos/``, e.g. ``shipped_demos("linegrid.npz")``."""
+    path = DEMOS_DIR / name
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"shipped demo set {name!r} not found at {path}; dgql's demo files come with the source tree "
+            "(install with `pip install -e .`) or regenerate them: `python -m dgql_envs.make_demos gridworld`"
+        )
+    return path
+
+
+class EnvMaker:
+    """A picklable ``() -> gym.Env`` for vectorised envs: ``EnvMaker("DGQL/LineGrid-v0", demos=...)``.
+
+    Unpickling it in a worker process imports ``dgql_envs``, which registers the ids there too.
+    """
+
+    def __init__(self, env_id: str, **make_kwargs: Any) -> None:
+        self.env_id = env_id
+        self.make_kwargs = make_kwargs
+
+    def __call__(self) -> gym.Env[Any, Any]:
+        return gym.make(self.env_id, **self.make_kwargs)
+
+
+class _ShippedDemoEntryPoint:
+    """Entry point of a ``...Replay-v0`` id: the base id with its shipped demo set by default."""
+
+    def __init__(self, env_cls: type[gym.Env[Any, Any]], demo_env_id: str, demo_file: str) -> None:
+        self.env_cls, self.demo_env_id, self.demo_file = env_cls, demo_env_id, demo_file
+
+    def __call__(self, demos: Any = None, **kwargs: Any) -> gym.Env[Any, Any]:
+        return make_curriculum_env(
+            self.env_cls, self.demo_env_id, demos=shipped_demos(self.demo_file) if demos is None else demos, **kwargs
+        )
+
+
+# Gridworlds (paper A.1.1), in rising difficulty. Time limit: twice the number of free cells.
+# Each has a plain id and a `...Replay-v0` id that loads its shipped shortest-path demo by default
+# (rl_zoo3 keys hyperparameters by id, so plain DQN and DGQL need one id each).
+GRIDWORLDS: dict[str, tuple[type[gym.Env[Any, Any]], int, str]] = {
+    "DGQL/RoomsGrid-v0": (RoomsGridEnv, 82, "roomsgrid.npz"),
+    "DGQL/LineGrid-v0": (LineGridEnv, 40, "linegrid.npz"),
+    "DGQL/MazeGrid-v0": (MazeGridEnv, 120, "mazegrid.npz"),
+}
+
+for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
+    gym.register(id=_env_id, entry_point=partial(make_curriculum_env, _env_cls, _env_id), max_episode_steps=_limit)
+    gym.register(
+        id=_env_id.replace("-v0", "Replay-v0"),
+        entry_point=_ShippedDemoEntryPoint(_env_cls, _env_id, _demo_file),
+        max_episode_steps=_limit,
+    )
+
+__all__ = [
+    "DEMOS_DIR",
+    "GRIDWORLDS",
+    "Demo",
+    "DemoFormatError",
+    "DemoMismatchError",
+    "DemoReplayCurriculum",
+    "DemoSet",
+    "EnvMaker",
+    "__version__",
+    "default_num_stages",
+    "load_demos",
+    "make_curriculum_env",
+    "make_replay_env",
+    "noisy_action",
+    "replay_length",
+    "save_demos",
+    "shipped_demos",
+]

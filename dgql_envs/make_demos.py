@@ -1,0 +1,66 @@
+"""Make demo sets: ``python -m dgql_envs.make_demos gridworld [--out demos/]``.
+
+``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import dgql_envs
+from dgql_envs.demos import Demo, DemoSet, save_demos
+from dgql_envs.gridworld.base import GridWorldEnv
+from dgql_envs.wrappers import effective_kwargs
+
+
+def gridworld_demo_set(env_id: str, seed: int = 0) -> DemoSet:
+    """A set holding one shortest-path demo of the gridworld ``env_id``, checked by rolling it out."""
+    env_cls = dgql_envs.GRIDWORLDS[env_id][0]
+    env = gym.make(env_id)
+    base = env.unwrapped
+    assert isinstance(base, GridWorldEnv)
+    actions = base.shortest_path_actions()
+    obs, _ = env.reset(seed=seed)
+    initial_state = base.capture_state()
+    observations, rewards = [obs], []
+    for action in actions:
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        rewards.append(reward)
+    if not (terminated and info["is_success"]):
+        raise RuntimeError(f"the shortest path of {env_id} did not reach the goal; the layout is broken")
+    demo = Demo(
+        actions=actions,
+        rewards=np.asarray(rewards, dtype=np.float64),
+        success=True,
+        reset_seed=seed,
+        initial_state=initial_state,
+        observations=np.asarray(observations, dtype=np.int64),
+    )
+    return DemoSet(
+        env_id=env_id,
+        env_kwargs={k: v for k, v in effective_kwargs(env_cls, {}).items() if k != "render_mode"},
+        demos=(demo,),
+        package_version=dgql_envs.__version__,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m dgql_envs.make_demos", description=__doc__)
+    sub = parser.add_subparsers(dest="kind", required=True)
+    grid = sub.add_parser("gridworld", help="one shortest-path demo per gridworld id")
+    grid.add_argument("--out", type=Path, default=dgql_envs.DEMOS_DIR, help="folder to write into")
+    args = parser.parse_args(argv)
+    if args.kind == "gridworld":
+        for env_id, (_cls, _limit, demo_file) in dgql_envs.GRIDWORLDS.items():
+            path = save_demos(gridworld_demo_set(env_id), args.out / demo_file)
+            print(f"{env_id}: wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

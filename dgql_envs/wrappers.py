@@ -1,0 +1,255 @@
+"""The wrapper that turns any replayable env into a DGQL curriculum env: noisy partial replay on reset.
+
+Every ``reset()`` (paper, Algorithm 1, lines 5-12):
+
+1. picks a demo uniformly at random from the wrapper's own generator (seeded by ``reset(seed=...)``);
+2. puts the env at that demo's start: ``env.reset(seed=demo.reset_seed)``, then, if the demo has an
+   exact ``initial_state`` and the env can restore one, ``env.unwrapped.restore_state(state)``;
+3. reseeds the env's own generator from the wrapper's, so the env's intrinsic noise (slippery
+   floors, sensor noise) differs between episodes that share a demo;
+4. replays the demo's first ``floor(T * L / K)`` actions, each perturbed by ``replay_noise``
+   (see :func:`dgql_envs.replay.noisy_action`), and returns the observation reached.
+
+The replayed steps happen inside ``reset()``: a ``TimeLimit`` placed outside this wrapper (as
+``gym.make`` does for the registered ids, and :func:`make_replay_env` does for any id) does not
+count them, so they do not eat into the exploration budget. They are counted in
+``total_replay_steps`` and in ``info["replay_steps"]`` so that results can report them.
+
+**When a noisy replay ends the episode early** (the noise walks into the goal, a hole or a time
+limit of the inner env): the replay is discarded and tried again from the same demo's start with
+fresh noise, up to ``max_replay_attempts`` times. If every attempt ends early, the episode starts
+from the demo's initial state (stage 0 for this episode) and ``info["replay_fallback"]`` is True.
+Steps of discarded attempts count as replay steps.
+
+**Optional env protocol** (methods of ``env.unwrapped``; an env without them still works):
+
+- ``restore_state(state: np.ndarray) -> None``: set the exact simulator state after the seeded reset.
+- ``replay_step(action) -> tuple[bool, bool]``: advance the dynamics without building an
+  observation (no rendering); returns ``(terminated, truncated)``.
+- ``observe() -> tuple[obs, info]``: the observation of the current state, used after
+  ``restore_state``/``replay_step``.
+
+Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``demo_index`` (int),
+``replay_steps`` (int, this reset, failed attempts included), ``replay_attempts`` (int),
+``replay_fallback`` (bool).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+
+from dgql_envs.demos import Demo, DemoSet, load_demos
+from dgql_envs.replay import default_num_stages, noisy_action, replay_length, validate_stage
+
+DemoSource = DemoSet | str | os.PathLike[str]
+
+
+class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
+    """Noisy partial replay of demonstrations at every reset, at a settable curriculum stage.
+
+    Args:
+        env: the env to wrap; it must not have a ``TimeLimit`` inside (put one outside).
+        demos: a :class:`~dgql_envs.demos.DemoSet` or the path of a demo file.
+        curriculum_stage: stage ``L`` in ``[0, K - 1]``; ``None`` starts at ``K - 1`` (the paper's start).
+        num_stages: ``K``; ``None`` means one more than the longest demo (paper A.1.1).
+        replay_noise: Discrete actions: chance of a random action; Box actions: Gaussian std.
+        max_replay_attempts: replays tried before falling back to the demo start (see module doc).
+        env_id: the id the env was made from, checked against the demo set's (``None`` skips).
+        env_kwargs: the env's constructor kwargs, checked against the set's recorded ones.
+        ignored_kwargs: constructor kwargs that do not change dynamics (skipped in that check).
+
+    Example:
+        >>> import gymnasium as gym, dgql_envs
+        >>> env = gym.make("DGQL/LineGrid-v0", demos="demos/linegrid.npz", curriculum_stage=5)
+        >>> obs, info = env.reset(seed=0)
+        >>> info["curriculum_stage"], info["replay_steps"]
+        (5, 4)
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        demos: DemoSource,
+        curriculum_stage: int | None = None,
+        num_stages: int | None = None,
+        replay_noise: float = 0.0,
+        max_replay_attempts: int = 10,
+        env_id: str | None = None,
+        env_kwargs: Mapping[str, Any] | None = None,
+        ignored_kwargs: Sequence[str] = ("render_mode",),
+    ) -> None:
+        super().__init__(env)
+        if not isinstance(replay_noise, (int, float)) or replay_noise < 0:
+            raise ValueError(f"replay_noise must be a number >= 0, got {replay_noise!r}")
+        if isinstance(env.action_space, gym.spaces.Discrete) and replay_noise > 1:
+            raise ValueError(f"for Discrete actions replay_noise is a probability in [0, 1], got {replay_noise}")
+        if max_replay_attempts < 1:
+            raise ValueError(f"max_replay_attempts must be >= 1, got {max_replay_attempts}")
+        self.demos = load_demos(demos)
+        self.demos.check_compatible(env_id, env.action_space, env_kwargs, ignored_kwargs)
+        self.num_stages = default_num_stages(self.demos.lengths) if num_stages is None else num_stages
+        validate_stage(0, self.num_stages)  # rejects a bad num_stages with a clear message
+        self._stage = validate_stage(
+            self.num_stages - 1 if curriculum_stage is None else curriculum_stage, self.num_stages
+        )
+        self.replay_noise = float(replay_noise)
+        self.max_replay_attempts = int(max_replay_attempts)
+        self.total_replay_steps = 0
+        self._rng, _ = seeding.np_random()
+        base = env.unwrapped
+        self._restore_state = getattr(base, "restore_state", None)
+        self._replay_step = getattr(base, "replay_step", None)
+        self._observe = getattr(base, "observe", None)
+        if (self._restore_state is not None or self._replay_step is not None) and self._observe is None:
+            raise TypeError(
+                f"{type(base).__name__} defines restore_state/replay_step but no observe(); "
+                "the wrapper needs observe() to read the state reached"
+            )
+
+    @property
+    def curriculum_stage(self) -> int:
+        """The current stage ``L`` (0 = true start, ``num_stages - 1`` = closest to the goal)."""
+        return self._stage
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
+        self._stage = validate_stage(stage, self.num_stages)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng, _ = seeding.np_random(seed)
+        index = int(self._rng.integers(len(self.demos)))
+        demo = self.demos[index]
+        steps = replay_length(len(demo), self._stage, self.num_stages)
+        replay_steps = 0
+        for attempt in range(1, self.max_replay_attempts + 1):
+            obs, info = self._reset_to_start(demo, options)
+            ended = False
+            for action in demo.actions[:steps]:
+                replay_steps += 1
+                ended, obs, info = self._replay_one(noisy_action(action, self.action_space, self.replay_noise, self._rng))
+                if ended:
+                    break
+            if not ended:
+                break
+        fallback = ended
+        if fallback:
+            obs, info = self._reset_to_start(demo, options)
+        elif steps > 0 and self._replay_step is not None:
+            assert self._observe is not None
+            obs, info = self._observe()
+        self.total_replay_steps += replay_steps
+        info = dict(info)
+        info.update(
+            curriculum_stage=self._stage,
+            demo_index=index,
+            replay_steps=replay_steps,
+            replay_attempts=attempt,
+            replay_fallback=fallback,
+        )
+        return obs, info
+
+    def _reset_to_start(self, demo: Demo, options: dict[str, Any] | None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=demo.reset_seed, options=options)
+        if demo.initial_state is not None and self._restore_state is not None:
+            self._restore_state(demo.initial_state)
+            assert self._observe is not None
+            obs, info = self._observe()
+        # The seed above rebuilt the demo's scene; the rest of the episode gets fresh env noise.
+        self.env.unwrapped.np_random = np.random.default_rng(self._rng.integers(2**63))
+        return obs, info
+
+    def _replay_one(self, action: Any) -> tuple[bool, Any, dict[str, Any]]:
+        if self._replay_step is not None:
+            terminated, truncated = self._replay_step(action)
+            return bool(terminated or truncated), None, {}
+        obs, _reward, terminated, truncated, info = self.env.step(action)
+        return bool(terminated or truncated), obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        return self.env.step(action)
+
+
+def effective_kwargs(env_cls: type, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The constructor kwargs ``env_cls(**kwargs)`` ends up with, defaults filled in."""
+    bound = inspect.signature(env_cls).bind(**kwargs)
+    bound.apply_defaults()
+    return {k: v for k, v in bound.arguments.items() if k != "self"}
+
+
+def make_curriculum_env(
+    env_cls: type[gym.Env[Any, Any]],
+    env_id: str,
+    demos: DemoSource | None = None,
+    curriculum_stage: int | None = None,
+    num_stages: int | None = None,
+    replay_noise: float = 0.0,
+    max_replay_attempts: int = 10,
+    **env_kwargs: Any,
+) -> gym.Env[Any, Any]:
+    """Entry point of the registered ids: ``env_cls(**env_kwargs)``, wrapped when ``demos`` is given.
+
+    ``env_kwargs`` are forwarded to ``env_cls`` only. Without ``demos`` the curriculum kwargs must
+    stay at their defaults (there is nothing to replay).
+    """
+    env = env_cls(**env_kwargs)
+    if demos is None:
+        if curriculum_stage is not None or num_stages is not None:
+            raise ValueError(
+                f"{env_id}: curriculum_stage/num_stages need demos=...; pass a demo file or DemoSet"
+            )
+        return env
+    ignored = ("render_mode", *getattr(env_cls, "DEMO_IGNORED_KWARGS", ()))
+    return DemoReplayCurriculum(
+        env,
+        demos,
+        curriculum_stage=curriculum_stage,
+        num_stages=num_stages,
+        replay_noise=replay_noise,
+        max_replay_attempts=max_replay_attempts,
+        env_id=env_id,
+        env_kwargs=effective_kwargs(env_cls, env_kwargs),
+        ignored_kwargs=ignored,
+    )
+
+
+def make_replay_env(
+    env_id: str,
+    demos: DemoSource,
+    curriculum_stage: int | None = None,
+    num_stages: int | None = None,
+    replay_noise: float = 0.0,
+    max_episode_steps: int | None = None,
+    **env_kwargs: Any,
+) -> gym.Env[Any, Any]:
+    """Any registered Gymnasium id (e.g. ``"FrozenLake-v1"``) with noisy partial demo replay.
+
+    The id's own ``TimeLimit`` is moved outside the replay wrapper so that replayed steps do not
+    count against it. ``env_kwargs`` go to ``gym.make``. Demos must come from the same id and
+    kwargs, and the env's ``reset(seed=...)`` must reproduce a demo's start.
+    """
+    spec = gym.spec(env_id)
+    limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
+    inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
+    env: gym.Env[Any, Any] = DemoReplayCurriculum(
+        inner,
+        demos,
+        curriculum_stage=curriculum_stage,
+        num_stages=num_stages,
+        replay_noise=replay_noise,
+        env_id=spec.id,
+        env_kwargs={**spec.kwargs, **env_kwargs},
+    )
+    if limit is not None:
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)
+    return env
