@@ -44,6 +44,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 
 from dgql_envs.demos import Demo, DemoSet, load_demos
@@ -113,6 +114,11 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
                 f"{type(base).__name__} defines restore_state/replay_step but no observe(); "
                 "the wrapper needs observe() to read the state reached"
             )
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The inner env's spec: for the registered ids this wrapper is part of the entry point."""
+        return self.env.spec
 
     @property
     def curriculum_stage(self) -> int:

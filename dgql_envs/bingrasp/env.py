@@ -1,0 +1,352 @@
+"""The Gymnasium env of the visual bin-grasping task (paper A.1.2): ``DGQL/BinGrasp-v0``."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dgql_envs.bingrasp._robosuite import mujoco
+from dgql_envs.bingrasp.task import (
+    BIN_CENTERS_XY,
+    BIN_FLOOR_TOP_Z,
+    BIN_INNER_HALF,
+    CAMERA_NAME,
+    OBJECT_SPECS,
+    BinGraspTask,
+)
+
+#: Per unit of action: the largest gripper displacement (m) and yaw change (rad) of one step.
+MAX_TRANSLATION = 0.06
+MAX_YAW = 0.6
+#: Yaw targets are kept in this range (rad) around the top-down grasp; a parallel gripper repeats every pi.
+YAW_LIMIT = np.pi / 2
+#: The box the gripper's target is clipped to (world frame, m): above the bins, fingertips off the floor.
+WORKSPACE_LOW = np.array([min(x for x, _ in BIN_CENTERS_XY) - BIN_INNER_HALF, -0.27, BIN_FLOOR_TOP_Z + 0.01])
+WORKSPACE_HIGH = np.array([max(x for x, _ in BIN_CENTERS_XY) + BIN_INNER_HALF, 0.27, BIN_FLOOR_TOP_Z + 0.30])
+#: The grip site's orientation with yaw 0: fingers pointing straight down, closing along world y.
+TOP_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+#: Mujoco state parts stored as a demo's ``initial_state``: everything ``mj_step`` reads.
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+_ROBOT_RGBA = np.array([0.92, 0.92, 0.92, 1.0])
+_GRIPPER_RGBA = np.array([0.25, 0.25, 0.28, 1.0])
+_OBSERVATIONS = ("image", "state")
+_RENDER_DETAILS = ("collision", "visual")
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """Rotation matrix about the world z axis."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def grasp_yaw(orientation: np.ndarray) -> float:
+    """The yaw of a gripper orientation relative to :data:`TOP_DOWN` (tilt ignored)."""
+    relative = orientation @ TOP_DOWN.T
+    return float(np.arctan2(relative[1, 0], relative[0, 0]))
+
+
+def rotation_vector(matrix: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix (what robosuite's absolute OSC input expects)."""
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(matrix).ravel())
+    w, xyz = quat[0], quat[1:]
+    norm = np.linalg.norm(xyz)
+    if norm < 1e-12:
+        return np.zeros(3)
+    angle = 2.0 * np.arctan2(norm, w)
+    return xyz / norm * angle
+
+
+class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Grasp any object out of three bins with a 7-DoF arm, seen through an over-the-shoulder camera.
+
+    ## Description
+    A Franka Panda (robosuite 1.5.2, MuJoCo) stands in front of three bins on a table. Six
+    primitive objects of varied shape, size and colour (see
+    :data:`dgql_envs.bingrasp.task.OBJECT_SPECS`) lie upright in the bins, each in a bin drawn at
+    random, at a random spot and yaw. The task (paper A.1.2) is to hold any object above the
+    bins when the episode ends. The arm is driven by robosuite's operational-space controller at
+    20 Hz (25 physics steps of 2 ms per env step); the gripper stays pointing down.
+
+    ## Action Space
+    ``Box(-1, 1, (6,), float32)``: ``[dx, dy, dz, dyaw, grip, terminate]``.
+
+    * ``dx, dy, dz``: gripper displacement, ``0.03`` m per unit, as a target relative to the
+      current grip point, in the world frame (x away from the robot, z up). Targets are clipped to
+      a box above the bins (fingertips cannot be driven through the bin floor).
+    * ``dyaw``: rotation about the vertical, ``0.25`` rad per unit; the yaw target stays in
+      ``[-pi/2, pi/2]``.
+    * ``grip``: ``> 0`` closes the gripper, ``<= 0`` opens it (robosuite ramps the finger command
+      over ~5 steps).
+    * ``terminate``: ``> 0`` ends the episode now (no motion is applied that step); ``<= 0`` continues.
+
+    The discrete commands are read by sign so that SB3's Gaussian and CEM policies can emit them.
+
+    ## Observation Space
+    ``observation="image"`` (``DGQL/BinGrasp-v0``): ``Box(0, 255, (image_size, image_size, 3), uint8)``,
+    channel-last RGB from the over-the-shoulder camera, upright. ``render_detail="collision"`` (the
+    default) draws the robot's collision shapes in flat colours (fast on a CPU rasteriser);
+    ``"visual"`` draws robosuite's full visual meshes (slow).
+
+    ``observation="state"`` (``DGQL/BinGraspState-v0``): ``Box(-inf, inf, (50,), float32)``: grip
+    point position (3), ``sin``/``cos`` of the gripper yaw (2), finger joint positions (2), the
+    gripper's ramped command (1), then per object its position (3) and quaternion ``w, x, y, z`` (4).
+
+    ## Starting State
+    The arm at robosuite's Panda home pose (gaussian joint noise, std 0.02 rad) with the gripper
+    open, the objects placed as described above. All draws come from ``self.np_random``, which
+    ``reset(seed=...)`` reseeds: the same seed gives the same scene, bit for bit.
+
+    ## Rewards
+    Sparse and binary: on the last step of an episode (terminate command or time limit) 1 if an
+    object's centre is at least 10 cm above the bin floor (5 cm above the rims) and over the bins,
+    else 0. Every other step gives 0.
+
+    ## Episode End
+    ``terminated`` on the terminate command. ``truncated`` after ``time_limit`` steps (the env
+    counts them itself so that the final reward can be given; replayed demo steps do not count).
+    Registered ids have no extra ``TimeLimit``; use ``time_limit=`` to change the horizon.
+
+    ## Info
+    ``is_success`` (bool): an object is lifted above the bins now; at every reset and step, so at
+    every episode end. ``num_lifted`` (int): how many are.
+
+    ## Arguments
+    * ``observation``: ``"image"`` or ``"state"``.
+    * ``image_size``: side of the square camera image in pixels (default 64).
+    * ``render_detail``: ``"collision"`` or ``"visual"`` (see above).
+    * ``time_limit``: steps per episode (default 100; the scripted expert needs about 40).
+    * ``render_mode``: ``"rgb_array"``: :meth:`render` returns the camera image at 256 px.
+
+    The registered ids also take ``demos``, ``curriculum_stage``, ``num_stages`` and
+    ``replay_noise`` (see :class:`dgql_envs.wrappers.DemoReplayCurriculum`). Replay is exact and
+    renders nothing: :meth:`restore_state` sets the full MuJoCo integration state and rebuilds
+    robosuite's controller state; :meth:`replay_step` runs physics and controller only. Starting
+    from the demo scenes without any replay (paper Figure 2c) is ``curriculum_stage=0``.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    #: Constructor kwargs that do not change the dynamics: demos recorded with one value replay with any.
+    DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = ("observation", "image_size", "render_detail")
+    render_size: ClassVar[int] = 256
+
+    def __init__(
+        self,
+        observation: str = "image",
+        image_size: int = 64,
+        render_detail: str = "collision",
+        time_limit: int = 100,
+        render_mode: str | None = None,
+    ) -> None:
+        if observation not in _OBSERVATIONS:
+            raise ValueError(f"observation must be one of {_OBSERVATIONS}, got {observation!r}")
+        if render_detail not in _RENDER_DETAILS:
+            raise ValueError(f"render_detail must be one of {_RENDER_DETAILS}, got {render_detail!r}")
+        if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 640:
+            raise ValueError(f"image_size must be an integer in [8, 640], got {image_size!r}")
+        if isinstance(time_limit, bool) or not isinstance(time_limit, (int, np.integer)) or time_limit < 1:
+            raise ValueError(f"time_limit must be an integer >= 1, got {time_limit!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.observation_type = observation
+        self.image_size = int(image_size)
+        self.render_detail = render_detail
+        self.time_limit = int(time_limit)
+        self.render_mode = render_mode
+
+        self.task = BinGraspTask()
+        self._sim = self.task.sim
+        self._model = self.task.sim.model._model
+        self._data = self.task.sim.data._data
+        self._robot = self.task.robots[0]
+        self._grip_site = self._robot.eef_site_id["right"]
+        self._gripper = self._robot.gripper["right"]
+        self._finger_qpos = np.array(self._robot._ref_gripper_joint_pos_indexes["right"])
+        self._substeps = int(round(self.task.control_timestep / self.task.model_timestep))
+        self._colour_collision_geoms()
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
+        if observation == "image":
+            self.observation_space = spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)
+        else:
+            size = 8 + 7 * len(OBJECT_SPECS)
+            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
+        self._renderers: dict[int, mujoco.Renderer] = {}
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.geomgroup[:] = 0
+        self._scene_option.geomgroup[0 if render_detail == "collision" else 1] = 1
+        if render_detail == "visual":
+            self._scene_option.geomgroup[0] = 1  # bins, table and floor are collision geoms
+            self._hide_robot_collision_geoms()
+        self._scene_option.sitegroup[:] = 0
+        self._elapsed_steps = 0
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def _robot_geom_mask(self) -> np.ndarray:
+        """Geoms of the robot's kinematic tree: mount, arm and gripper."""
+        root = self._model.body(self._robot.robot_model.root_body).id
+        in_robot = np.zeros(self._model.nbody, dtype=bool)
+        for body in range(self._model.nbody):  # parents come before children in MuJoCo's body order
+            in_robot[body] = body == root or (body > 0 and in_robot[self._model.body_parentid[body]])
+        return in_robot[self._model.geom_bodyid]
+
+    def _colour_collision_geoms(self) -> None:
+        """Give collision geoms (the fast renderer's scene) flat colours: arm, gripper, objects."""
+        model = self._model
+        group0 = model.geom_group == 0
+        robot = self._robot_geom_mask() & group0
+        gripper_bodies = [self._model.body(name).id for name in self._gripper.bodies]
+        gripper = np.isin(model.geom_bodyid, gripper_bodies) & group0
+        model.geom_matid[robot] = -1  # a material would override the flat colour
+        model.geom_rgba[robot] = _ROBOT_RGBA
+        model.geom_rgba[gripper] = _GRIPPER_RGBA
+        for body_id, spec in zip(self.task.object_body_ids, OBJECT_SPECS):
+            mask = (model.geom_bodyid == body_id) & group0
+            model.geom_matid[mask] = -1
+            model.geom_rgba[mask] = spec.rgba
+
+    def _hide_robot_collision_geoms(self) -> None:
+        model = self._model
+        mask = self._robot_geom_mask() & (model.geom_group == 0)
+        mask |= np.isin(model.geom_bodyid, self.task.object_body_ids) & (model.geom_group == 0)
+        model.geom_rgba[mask, 3] = 0.0
+
+    # -- gym API ----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        # robosuite draws robot noise and placements from task.rng; make that our seeded generator.
+        self.task.rng = self.np_random
+        self.task.reset()
+        self._elapsed_steps = 0
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be 6 finite numbers [dx, dy, dz, dyaw, grip, terminate], got {action!r}")
+        terminated, _ = self.replay_step(action)
+        self._elapsed_steps += 1
+        truncated = not terminated and self._elapsed_steps >= self.time_limit
+        obs, info = self.observe()
+        reward = float(info["is_success"]) if terminated or truncated else 0.0
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode == "rgb_array":
+            return self._render_camera(self.render_size)
+        return None
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+        super().close()
+
+    # -- replay protocol (see dgql_envs.wrappers) -------------------------------------------------
+    def replay_step(self, action: np.ndarray) -> tuple[bool, bool]:
+        """One control step of physics and controller, no observation; returns ``(terminated, False)``."""
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        if action[5] > 0:
+            return True, False
+        data = self._data
+        position = data.site_xpos[self._grip_site]
+        target = np.clip(position + action[:3] * MAX_TRANSLATION, WORKSPACE_LOW, WORKSPACE_HIGH)
+        yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
+        target_yaw = float(np.clip(yaw + action[3] * MAX_YAW, -YAW_LIMIT, YAW_LIMIT))
+        orientation = rotation_vector(yaw_rotation(target_yaw) @ TOP_DOWN)
+        command = np.concatenate([target, orientation, [1.0 if action[4] > 0 else -1.0]])
+        for substep in range(self._substeps):
+            mujoco.mj_step1(self._model, data)
+            self._robot.control(command, policy_step=substep == 0)
+            mujoco.mj_step2(self._model, data)
+        return False, False
+
+    def observe(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """The observation and info of the current state."""
+        lifted = self.task.lifted_objects()
+        info = {"is_success": bool(lifted.any()), "num_lifted": int(lifted.sum())}
+        if self.observation_type == "image":
+            return self._render_camera(self.image_size), info
+        return self.state_vector(), info
+
+    def capture_state(self) -> np.ndarray:
+        """The exact MuJoCo state (:data:`STATE_SPEC`) as a flat float64 vector."""
+        state = np.empty(mujoco.mj_stateSize(self._model, STATE_SPEC))
+        mujoco.mj_getState(self._model, self._data, state, STATE_SPEC)
+        return state
+
+    def restore_state(self, state: np.ndarray) -> None:
+        """Set a state from :meth:`capture_state` taken right after a reset, exactly.
+
+        robosuite keeps state outside MuJoCo: the controllers (nullspace target = the joints when
+        they were built, goals) and the gripper's ramped command. They are rebuilt here as
+        ``reset()`` builds them. The env has no observables, so there are no sampling timers.
+        """
+        state = np.asarray(state, dtype=np.float64)
+        expected = mujoco.mj_stateSize(self._model, STATE_SPEC)
+        if state.shape != (expected,) or not np.all(np.isfinite(state)):
+            raise ValueError(
+                f"a BinGrasp state is a finite vector of {expected} floats (mjSTATE_INTEGRATION), got "
+                f"shape {state.shape}; was it recorded with another robosuite/MuJoCo model?"
+            )
+        mujoco.mj_setState(self._model, self._data, state, STATE_SPEC)
+        mujoco.mj_forward(self._model, self._data)
+        robot = self._robot
+        robot._load_controller()
+        self._gripper.current_action = np.zeros(self._gripper.dof)
+        robot.composite_controller.update_state()
+        robot.composite_controller.reset()
+        self._elapsed_steps = 0
+
+    # -- observations -----------------------------------------------------------------------------
+    def state_vector(self) -> np.ndarray:
+        """The low-dimensional observation (see the class docstring)."""
+        data = self._data
+        yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
+        parts = [
+            data.site_xpos[self._grip_site],
+            [np.sin(yaw), np.cos(yaw)],
+            data.qpos[self._finger_qpos],
+            self._gripper.current_action[1:2],
+        ]
+        for body_id in self.task.object_body_ids:
+            parts.append(data.xpos[body_id])
+            parts.append(data.xquat[body_id])
+        return np.concatenate(parts).astype(np.float32)
+
+    def _render_camera(self, size: int) -> np.ndarray:
+        renderer = self._renderers.get(size)
+        if renderer is None:
+            # Made on first use, so that an env built in a parent process holds no GL context.
+            renderer = self._renderers[size] = mujoco.Renderer(self._model, size, size)
+        renderer.update_scene(self._data, camera=CAMERA_NAME, scene_option=self._scene_option)
+        return renderer.render()
+
+    # -- for the expert and the tests -------------------------------------------------------------
+    @property
+    def grip_position(self) -> np.ndarray:
+        """World position of the grip point between the fingertips."""
+        return np.array(self._data.site_xpos[self._grip_site])
+
+    @property
+    def grip_yaw(self) -> float:
+        """Yaw of the gripper relative to :data:`TOP_DOWN`."""
+        return grasp_yaw(self._data.site_xmat[self._grip_site].reshape(3, 3))
+
+    @property
+    def finger_opening(self) -> float:
+        """Distance between the finger joints (m); about 0.08 open."""
+        qpos = self._data.qpos[self._finger_qpos]
+        return float(qpos[0] - qpos[1])
+
+    @property
+    def elapsed_steps(self) -> int:
+        """Agent steps taken in this episode (replayed demo steps not included)."""
+        return self._elapsed_steps

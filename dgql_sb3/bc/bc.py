@@ -1,0 +1,175 @@
+"""Behaviour cloning: supervised learning of the demo actions, in SB3's off-policy shape."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+
+from dgql_envs.wrappers import DemoSource
+from dgql_sb3.bc.policies import BCPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
+from dgql_sb3.buffers import DemoLearnerMixin, add_transitions, demo_transitions
+
+SelfBC = TypeVar("SelfBC", bound="BC")
+
+
+class BC(DemoLearnerMixin, OffPolicyAlgorithm):
+    """Behaviour cloning (Pomerleau 1989; paper ref. [2]) on demo (observation, action) pairs.
+
+    The demos are replayed through their env (:func:`dgql_sb3.buffers.demo_transitions`) into a
+    buffer of exactly their size; training samples only from it. ``learn(total_timesteps)`` steps
+    the env with the current policy so that SB3's rollout logs and callbacks (``EvalCallback``,
+    rl_zoo3) see how the clone does, but those steps are not learned from: every env step is
+    followed by ``gradient_steps`` supervised updates. :meth:`pretrain` trains without the env.
+    The trained model is a guide policy for :class:`dgql_envs.guide.GuidePolicyCurriculum`.
+
+    Args:
+        policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a :class:`BCPolicy` subclass.
+        env: the env (or its id), used for the spaces and for monitoring rollouts.
+        demos: the demo set (or its path) to clone; required to learn.
+        learning_rate: learning rate (a float or a schedule of the progress remaining).
+        batch_size: minibatch size.
+        train_freq: supervised updates happen every this many env steps.
+        gradient_steps: supervised updates per ``train_freq``.
+        demo_env_id: env to replay the demos in (``None``: the demo set's id).
+        demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        stats_window_size: episodes averaged in the rollout logs.
+        tensorboard_log: tensorboard folder (``None``: none).
+        policy_kwargs: kwargs of the policy (``net_arch``, ...).
+        verbose: 0 silent, 1 info, 2 debug.
+        seed: random seed.
+        device: torch device.
+        _init_setup_model: build the network now.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: BCPolicy
+
+    def __init__(
+        self,
+        policy: str | type[BCPolicy],
+        env: GymEnv | str,
+        demos: DemoSource | None = None,
+        learning_rate: float | Schedule = 1e-3,
+        batch_size: int = 64,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        demo_env_id: str | None = None,
+        demo_env_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=1,  # a placeholder: the demo buffer is sized to the demos when they are added
+            learning_starts=0,
+            batch_size=batch_size,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Discrete, spaces.Box),
+            support_multi_env=True,
+        )
+        self.demos = demos
+        self.demo_env_id = demo_env_id
+        self.demo_env_kwargs = demo_env_kwargs
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._demos_added = False
+
+    def _add_demos_once(self) -> None:
+        if self._demos_added:
+            return
+        if self.demos is None:
+            raise ValueError("BC needs demos=... (a demo set or the path of one) to learn from")
+        transitions = demo_transitions(self.demos, self.demo_env_id, self.demo_env_kwargs)
+        self.replay_buffer = ReplayBuffer(
+            len(transitions) + 1, self.observation_space, self.action_space, device=self.device, n_envs=1
+        )
+        self.num_demo_transitions = add_transitions(self.replay_buffer, transitions)
+        self._demos_added = True
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # BC learns from the demos only: online steps are for monitoring and are not stored.
+        self._last_obs = new_obs
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = self._vec_normalize_env.get_original_obs()
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        losses, accuracies = [], []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            loss = self.policy.bc_loss(data.observations, data.actions)
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            self.policy.optimizer.step()
+            losses.append(loss.item())
+            if self.policy.discrete:
+                with th.no_grad():
+                    predicted = self.policy(data.observations).argmax(dim=1)
+                    accuracies.append((predicted == data.actions.long().reshape(-1)).float().mean().item())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", float(np.mean(losses)))
+        if accuracies:
+            self.logger.record("train/accuracy", float(np.mean(accuracies)))
+
+    def learn(
+        self: SelfBC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "BC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfBC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "num_demo_transitions"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []

@@ -1,0 +1,359 @@
+"""Demonstrations into Stable-Baselines3 replay buffers.
+
+A demo set stores actions, rewards and reset seeds, not always observations (and never the
+observations of another renderer or image size). :func:`demo_transitions` therefore replays every
+demo with zero noise through the real env (the set's id and kwargs, or others given) to
+regenerate the observations and rewards, and checks that the replay reproduces the recorded
+rewards and success. :func:`add_demos_to_buffer` writes the transitions into an SB3 replay buffer,
+either among the online data or, with :class:`DemoMixReplayBuffer`, into a separate demo buffer
+sampled at a fixed ratio (RLPD, Ball et al. 2023, https://arxiv.org/abs/2302.02948).
+
+Conventions of the buffers (those of SB3's off-policy algorithms): ``Box`` actions are stored
+scaled to ``[-1, 1]``; image observations are stored in the buffer's layout (channel-first when the
+algorithm's env is wrapped in ``VecTransposeImage``); the last step of a demo that did not end the
+episode is stored as a time-out (``done`` with ``TimeLimit.truncated``), so targets bootstrap
+there and n-step returns stop at the demo's end.
+
+:class:`DemoLearnerMixin` gives an algorithm a ``demos`` argument and :meth:`~DemoLearnerMixin.pretrain`
+(offline gradient steps on the buffer); BC, CQL and AWAC use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
+
+import dgql_envs  # noqa: F401  (registers the DGQL ids the demos were recorded on)
+from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
+from dgql_envs.wrappers import DemoSource
+
+
+@dataclass(frozen=True)
+class DemoTransitions:
+    """All transitions of a demo set, replayed through the env, in order.
+
+    Attributes:
+        observations: ``(M, *obs_shape)`` observation before each action, as the env emits it.
+        actions: ``(M, *action_shape)`` the demo actions, in the env's units.
+        rewards: ``(M,)`` rewards of the replay.
+        next_observations: ``(M, *obs_shape)`` observation after each action.
+        terminated: ``(M,)`` the env ended the episode at this step.
+        demo_end: ``(M,)`` last step of its demo.
+        demo_index: ``(M,)`` index of the demo each transition comes from.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_observations: np.ndarray
+    terminated: np.ndarray
+    demo_end: np.ndarray
+    demo_index: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def demo_transitions(
+    demos: DemoSource,
+    env_id: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    reward_tolerance: float = 1e-6,
+) -> DemoTransitions:
+    """Replay every demo with zero noise through the env and return its transitions.
+
+    Each demo starts from ``env.reset(seed=demo.reset_seed)`` (then ``restore_state`` of its exact
+    initial state where the env supports it), exactly as it was recorded; the env's time limit is
+    lifted for the replay.
+
+    Args:
+        demos: a demo set or the path of one.
+        env_id: the env to replay in; ``None`` uses the set's ``env_id``. Another id with the same
+            dynamics gives the demos in its observations (e.g. demos recorded on
+            ``DGQL/BinGrasp-v0`` replayed in ``DGQL/BinGraspState-v0``).
+        env_kwargs: kwargs for ``gym.make``; ``None`` uses the set's recorded ``env_kwargs`` when
+            ``env_id`` is ``None`` and the id's defaults otherwise.
+        reward_tolerance: largest allowed difference between recorded and replayed rewards.
+
+    Raises:
+        DemoMismatchError: the replay does not reproduce a demo: different rewards, a different
+            success, or an episode that ends before the demo does.
+        ValueError: a ``Dict`` observation space (not supported yet).
+    """
+    demo_set: DemoSet = load_demos(demos)
+    if env_id is None:
+        env_id, kwargs = demo_set.env_id, dict(demo_set.env_kwargs if env_kwargs is None else env_kwargs)
+    else:
+        kwargs = dict(env_kwargs or {})
+    spec = dataclasses.replace(gym.spec(env_id), max_episode_steps=None)
+    env = gym.make(spec, **kwargs)
+    if isinstance(env.observation_space, spaces.Dict):
+        env.close()
+        raise ValueError("demo_transitions does not support Dict observation spaces yet")
+    demo_set.check_compatible(None, env.action_space)
+    base = env.unwrapped
+    restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
+    columns: dict[str, list[Any]] = {name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")}
+    try:
+        for index, demo in enumerate(demo_set):
+            obs, info = env.reset(seed=demo.reset_seed)
+            if demo.initial_state is not None and restore is not None and observe is not None:
+                restore(demo.initial_state)
+                obs, info = observe()
+            terminated = truncated = False
+            rewards = []
+            for step, action in enumerate(demo.actions):
+                if terminated or truncated:
+                    raise DemoMismatchError(
+                        f"demo {index} has {len(demo)} actions but its replay in {env_id!r} ended after {step}; "
+                        "the demo was recorded with other dynamics (env kwargs) or another version"
+                    )
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                columns["obs"].append(obs)
+                columns["act"].append(action)
+                columns["next"].append(next_obs)
+                columns["term"].append(terminated)
+                columns["end"].append(step == len(demo) - 1)
+                columns["index"].append(index)
+                rewards.append(float(reward))
+                obs = next_obs
+            if np.max(np.abs(np.asarray(rewards) - demo.rewards)) > reward_tolerance:
+                raise DemoMismatchError(
+                    f"replaying demo {index} in {env_id!r} gave rewards that differ from the recorded ones "
+                    f"(sum {sum(rewards):.4g} vs {demo.rewards.sum():.4g}); the env is not the one recorded"
+                )
+            replayed_success = bool(info.get("is_success", terminated))
+            if replayed_success != bool(demo.success):
+                raise DemoMismatchError(
+                    f"demo {index} is recorded as success={demo.success} but its replay in {env_id!r} "
+                    f"gives success={replayed_success}"
+                )
+            columns["rew"].extend(rewards)
+    finally:
+        env.close()
+    return DemoTransitions(
+        observations=np.asarray(columns["obs"]),
+        actions=np.asarray(columns["act"]),
+        rewards=np.asarray(columns["rew"], dtype=np.float32),
+        next_observations=np.asarray(columns["next"]),
+        terminated=np.asarray(columns["term"], dtype=bool),
+        demo_end=np.asarray(columns["end"], dtype=bool),
+        demo_index=np.asarray(columns["index"], dtype=np.int64),
+    )
+
+
+def _to_buffer_layout(observations: np.ndarray, buffer: ReplayBuffer) -> np.ndarray:
+    """Observations in the buffer's layout: channel-last images become channel-first if it expects so."""
+    shape = tuple(buffer.obs_shape)
+    if isinstance(buffer.observation_space, spaces.Discrete):
+        return observations.reshape(len(observations), *shape)
+    if observations.shape[1:] == shape:
+        return observations
+    if observations.ndim == 4 and (observations.shape[3], *observations.shape[1:3]) == shape:
+        return np.transpose(observations, (0, 3, 1, 2))
+    raise ValueError(
+        f"demo observations have shape {observations.shape[1:]} but the replay buffer stores {shape}; "
+        "the demos come from an env with another observation space"
+    )
+
+
+def _to_buffer_actions(actions: np.ndarray, action_space: spaces.Space) -> np.ndarray:
+    """Actions as SB3's off-policy algorithms store them: ``Box`` scaled to ``[-1, 1]``."""
+    if isinstance(action_space, spaces.Box):
+        low, high = action_space.low, action_space.high
+        return (2.0 * (actions - low) / (high - low) - 1.0).astype(np.float32)
+    return actions
+
+
+def add_transitions(buffer: ReplayBuffer, transitions: DemoTransitions) -> int:
+    """Write demo transitions into an SB3 ``ReplayBuffer`` (or subclass); return how many were written.
+
+    A buffer with ``n_envs > 1`` is filled ``n_envs`` transitions per row; a last, partial row is
+    padded with transitions from the start of the set (a few demo transitions appear twice).
+
+    Raises:
+        ValueError: a ``DictReplayBuffer``, a buffer with ``optimize_memory_usage`` (it derives the
+            next observation from the next row, which demo rows do not follow), or observations
+            that do not fit the buffer.
+    """
+    if isinstance(buffer, DictReplayBuffer):
+        raise ValueError("add_transitions does not support DictReplayBuffer yet")
+    if buffer.optimize_memory_usage:
+        raise ValueError(
+            "demos cannot go into a replay buffer with optimize_memory_usage=True; use "
+            "DemoMixReplayBuffer (its demo part is a plain buffer) or optimize_memory_usage=False"
+        )
+    count = len(transitions)
+    if count == 0:
+        return 0
+    obs = _to_buffer_layout(transitions.observations, buffer)
+    next_obs = _to_buffer_layout(transitions.next_observations, buffer)
+    actions = _to_buffer_actions(transitions.actions, buffer.action_space)
+    n_envs = buffer.n_envs
+    rows = -(-count // n_envs)
+    order = np.arange(rows * n_envs) % count
+    for row in range(rows):
+        idx = order[row * n_envs : (row + 1) * n_envs]
+        timeouts = transitions.demo_end[idx] & ~transitions.terminated[idx]
+        buffer.add(
+            obs[idx],
+            next_obs[idx],
+            actions[idx],
+            transitions.rewards[idx],
+            transitions.terminated[idx] | transitions.demo_end[idx],
+            [{"TimeLimit.truncated": bool(t)} for t in timeouts],
+        )
+    return count
+
+
+class DemoMixReplayBuffer(ReplayBuffer):
+    """A replay buffer with a separate demo buffer; each batch holds a fixed fraction of demo transitions.
+
+    As in RLPD: ``round(batch_size * demo_ratio)`` samples come from the demos, the rest from the
+    online data (all from the demos while there is no online data yet). Pass it as
+    ``replay_buffer_class=DemoMixReplayBuffer, replay_buffer_kwargs={"demo_ratio": 0.5}``; the
+    demo part is sized to the demos when they are added (:meth:`add_demos`).
+
+    Args:
+        buffer_size: capacity of the online part.
+        observation_space: the observation space.
+        action_space: the action space.
+        device: torch device of the samples.
+        n_envs: number of envs adding online data.
+        optimize_memory_usage: for the online part only.
+        handle_timeout_termination: see SB3's ``ReplayBuffer``.
+        demo_ratio: fraction of each batch drawn from the demos, in ``[0, 1]``.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        demo_ratio: float = 0.5,
+    ) -> None:
+        if not 0.0 <= demo_ratio <= 1.0:
+            raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.demo_ratio = float(demo_ratio)
+        self.demo_buffer: ReplayBuffer | None = None
+
+    def add_demos(self, transitions: DemoTransitions) -> int:
+        """Put ``transitions`` in the demo part (replacing earlier demos); return how many."""
+        self.demo_buffer = ReplayBuffer(
+            max(len(transitions), 1) + 1,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            n_envs=1,
+            handle_timeout_termination=self.handle_timeout_termination,
+        )
+        return add_transitions(self.demo_buffer, transitions)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        demo_size = 0 if self.demo_buffer is None else self.demo_buffer.size()
+        if demo_size == 0:
+            return super().sample(batch_size, env=env)
+        assert self.demo_buffer is not None
+        n_demo = batch_size if self.size() == 0 else int(round(batch_size * self.demo_ratio))
+        if n_demo == 0:
+            return super().sample(batch_size, env=env)
+        demo = self.demo_buffer.sample(n_demo, env=env)
+        if n_demo == batch_size:
+            return demo
+        online = super().sample(batch_size - n_demo, env=env)
+        # Both parts are plain 1-step buffers (no n-step discounts), so the fields concatenate.
+        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(online[:5], demo[:5])))
+
+
+def add_demos_to_buffer(
+    buffer: ReplayBuffer,
+    demos: DemoSource | DemoTransitions,
+    env_id: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> int:
+    """Replay ``demos`` (see :func:`demo_transitions`) and add them to ``buffer``; return how many.
+
+    A :class:`DemoMixReplayBuffer` receives them in its demo part, any other buffer among its data.
+    """
+    transitions = demos if isinstance(demos, DemoTransitions) else demo_transitions(demos, env_id, env_kwargs)
+    if isinstance(buffer, DemoMixReplayBuffer):
+        return buffer.add_demos(transitions)
+    return add_transitions(buffer, transitions)
+
+
+SelfDemoLearner = TypeVar("SelfDemoLearner", bound="DemoLearnerMixin")
+
+
+class DemoLearnerMixin:
+    """Demos for an off-policy algorithm: added to its replay buffer once, before learning or pretraining.
+
+    The algorithm sets ``self.demos`` (a demo set, a path, or ``None``) and, optionally,
+    ``self.demo_env_id``/``self.demo_env_kwargs`` (where to replay them; ``None``: the set's own).
+    After ``load`` the demos are added again at the next ``learn``/``pretrain`` (a fresh buffer).
+    """
+
+    demos: DemoSource | None
+    demo_env_id: str | None = None
+    demo_env_kwargs: dict[str, Any] | None = None
+    replay_buffer: ReplayBuffer | None
+    num_demo_transitions: int = 0
+    _demos_added: bool = False
+    _logger: Logger | None
+
+    def _add_demos_once(self) -> None:
+        if self._demos_added or self.demos is None:
+            return
+        assert self.replay_buffer is not None
+        self.num_demo_transitions = add_demos_to_buffer(
+            self.replay_buffer, self.demos, self.demo_env_id, self.demo_env_kwargs
+        )
+        self._demos_added = True
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        self._add_demos_once()
+        return result
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_demos_added"]  # type: ignore[misc]
+
+    def pretrain(self: SelfDemoLearner, gradient_steps: int, batch_size: int | None = None) -> SelfDemoLearner:
+        """Offline training: ``gradient_steps`` updates on the replay buffer (the demos before any online data).
+
+        Records under ``train/`` like online training (into a silent logger if ``learn`` has not set one).
+        """
+        if gradient_steps < 1:
+            raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
+        if self.demos is None and (self.replay_buffer is None or self.replay_buffer.size() == 0):
+            raise ValueError("pretrain needs demos=... (or a filled replay buffer): there is nothing to learn from")
+        self._add_demos_once()
+        if getattr(self, "_logger", None) is None:
+            # Not set_logger: that would stop a later learn() from setting up its own logger.
+            self._logger = Logger(folder=None, output_formats=[])
+        size = batch_size if batch_size is not None else self.batch_size  # type: ignore[attr-defined]
+        self.train(gradient_steps=gradient_steps, batch_size=size)  # type: ignore[attr-defined]
+        return self

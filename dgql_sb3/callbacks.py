@@ -1,0 +1,262 @@
+"""Stable-Baselines3 callbacks: the DGQL curriculum, Q-error against the exact Q*, and success evaluation.
+
+The callbacks talk to environments only through ``VecEnv.env_method``/``get_attr``, so they work
+with ``DummyVecEnv`` and ``SubprocVecEnv`` and through any Gymnasium wrappers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_wrapper
+
+#: Attribute under which the curriculum stage is stored on the model, so that it is saved with it.
+STAGE_ATTRIBUTE = "dgql_curriculum_stage"
+
+
+def evaluate_success(
+    model: BaseAlgorithm, env: VecEnv, n_eval_episodes: int, deterministic: bool = True
+) -> tuple[float, int]:
+    """Run ``n_eval_episodes`` and return (success rate from ``info["is_success"]``, env steps used)."""
+    successes: list[bool] = []
+    steps = [0]
+
+    def _track(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
+        steps[0] += 1
+        if locals_["done"]:
+            info = locals_["info"]
+            if "is_success" not in info:
+                raise KeyError(
+                    "the eval env must put info['is_success'] at every episode end (DGQL envs do)"
+                )
+            successes.append(bool(info["is_success"]))
+
+    evaluate_policy(model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, callback=_track)
+    return float(np.mean(successes)), steps[0]
+
+
+def make_eval_env_like(training_env: VecEnv, seed: int | None = None) -> VecEnv:
+    """A one-env ``VecEnv`` rebuilt from the training env's ``spec`` (same id and kwargs).
+
+    Works when rl_zoo3 or ``make_vec_env`` built the training env from an id; image envs get the
+    same ``VecTransposeImage`` SB3 adds, and ``VecNormalize`` statistics are synced at every
+    evaluation. Other vec-wrappers (frame stacking) are not copied: pass an ``eval_env`` then.
+    """
+    spec = training_env.get_attr("spec", indices=[0])[0]
+    if spec is None:
+        raise ValueError(
+            "the training env was not made by gym.make (it has no spec), so no eval env can be rebuilt "
+            "from it; pass eval_env=... explicitly"
+        )
+    # Wrappers that cannot be rebuilt from their spec (SB3's Monitor) are left out; _wrap_env adds a Monitor.
+    rebuildable = tuple(w for w in spec.additional_wrappers if w.kwargs is not None)
+    env = BaseAlgorithm._wrap_env(gym.make(dataclasses.replace(spec, additional_wrappers=rebuildable)))
+    if training_env.has_attr("curriculum_stage") and not env.has_attr("curriculum_stage"):
+        raise ValueError(
+            f"rebuilding {spec.id!r} from its spec gave an env without the demo curriculum (it was added "
+            "outside gym.make, e.g. by make_replay_env); pass eval_env=... explicitly"
+        )
+    if unwrap_vec_wrapper(training_env, VecNormalize) is not None:
+        env = VecNormalize(env, training=False, norm_reward=False)
+    if seed is not None:
+        env.seed(seed)
+    return env
+
+
+class CurriculumCallback(BaseCallback):
+    """Evaluate at the current stage and step the DGQL curriculum back once success >= ``threshold``.
+
+    Paper, Algorithm 1, lines 19-22: every ``eval_freq`` calls, run ``n_eval_episodes`` in the eval
+    env at stage ``L``; if the success rate is at least ``threshold`` (beta) and ``L > 0``, move every
+    training and eval env to ``L - 1`` (one stage per evaluation). The stage is stored on the model
+    (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage.
+
+    Logged: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps`` (replayed
+    env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on curriculum
+    evaluations so far). ``history`` keeps one :class:`CurriculumRecord` per evaluation.
+
+    Args:
+        threshold: beta, the success rate needed to move one stage back, in (0, 1].
+        eval_freq: evaluate every this many callback calls (one call = one step of every env).
+        n_eval_episodes: episodes per evaluation.
+        eval_env: env to evaluate in; ``None`` rebuilds one from the training env's spec.
+        deterministic: evaluate the greedy policy.
+        verbose: 1 prints every stage change.
+    """
+
+    def __init__(
+        self,
+        threshold: float = 0.8,
+        eval_freq: int = 1000,
+        n_eval_episodes: int = 10,
+        eval_env: gym.Env[Any, Any] | VecEnv | None = None,
+        deterministic: bool = True,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if not 0 < threshold <= 1:
+            raise ValueError(f"threshold (beta) must be in (0, 1], got {threshold}")
+        if eval_freq < 1 or n_eval_episodes < 1:
+            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
+        self.threshold = threshold
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.deterministic = deterministic
+        self._eval_env_arg = eval_env
+        self.eval_env: VecEnv | None = None
+        self.stage = -1
+        self.eval_steps = 0
+        self.history: list[CurriculumRecord] = []
+
+    def _init_callback(self) -> None:
+        assert self.training_env is not None
+        try:
+            stages = self.training_env.get_attr("curriculum_stage")
+            self.num_stages = int(self.training_env.get_attr("num_stages", indices=[0])[0])
+        except AttributeError:
+            raise ValueError(
+                "CurriculumCallback needs curriculum envs: make the training env with demos=... "
+                "(e.g. gym.make('DGQL/LineGrid-v0', demos='demos/linegrid.npz'))"
+            ) from None
+        if self._eval_env_arg is None:
+            seed = None if self.model.seed is None else self.model.seed + 10_000
+            self.eval_env = make_eval_env_like(self.training_env, seed=seed)
+        else:
+            self.eval_env = BaseAlgorithm._wrap_env(self._eval_env_arg)  # type: ignore[arg-type]
+        saved = getattr(self.model, STAGE_ATTRIBUTE, None)
+        self._apply_stage(int(saved) if saved is not None else int(min(stages)))
+
+    def _apply_stage(self, stage: int) -> None:
+        assert self.training_env is not None and self.eval_env is not None
+        self.training_env.env_method("set_curriculum_stage", stage)
+        self.eval_env.env_method("set_curriculum_stage", stage)
+        self.stage = stage
+        setattr(self.model, STAGE_ATTRIBUTE, stage)
+
+    def replay_steps(self) -> int:
+        """Env steps replayed so far in all training envs."""
+        assert self.training_env is not None
+        return int(sum(self.training_env.get_attr("total_replay_steps")))
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq != 0:
+            return True
+        assert self.training_env is not None and self.eval_env is not None
+        if isinstance(self.eval_env, VecNormalize) or unwrap_vec_wrapper(self.eval_env, VecNormalize):
+            sync_envs_normalization(self.training_env, self.eval_env)
+        evaluated_stage = self.stage
+        success, steps = evaluate_success(self.model, self.eval_env, self.n_eval_episodes, self.deterministic)
+        self.eval_steps += steps
+        if success >= self.threshold and self.stage > 0:
+            self._apply_stage(self.stage - 1)
+            if self.verbose >= 1:
+                print(f"curriculum: success {success:.2f} at stage {evaluated_stage}, now stage {self.stage}")
+        replay = self.replay_steps()
+        self.history.append(
+            CurriculumRecord(self.num_timesteps, replay, self.eval_steps, evaluated_stage, success, self.stage)
+        )
+        self.logger.record("curriculum/stage", self.stage)
+        self.logger.record("curriculum/success", success)
+        self.logger.record("curriculum/replay_steps", replay)
+        self.logger.record("curriculum/eval_steps", self.eval_steps)
+        return True
+
+
+@dataclass(frozen=True)
+class CurriculumRecord:
+    """One curriculum evaluation: counters at that time, the stage evaluated, its success, the new stage."""
+
+    timesteps: int
+    replay_steps: int
+    eval_steps: int
+    evaluated_stage: int
+    success: float
+    stage: int
+
+
+def q_values(model: BaseAlgorithm, observations: np.ndarray) -> np.ndarray:
+    """Q(s, .) for a batch of observations from a discrete-action Q-learning model (DQN-shaped)."""
+    q_net = getattr(model, "q_net", None) or getattr(model.policy, "q_net", None)
+    if q_net is None:
+        raise TypeError(f"{type(model).__name__} has no q_net; Q-error needs a discrete Q-learning model")
+    obs_tensor, _ = model.policy.obs_to_tensor(observations)
+    with th.no_grad():
+        return q_net(obs_tensor).cpu().numpy()
+
+
+def q_error(q: np.ndarray, q_star: np.ndarray) -> float:
+    """Mean absolute error ``mean |Q(s, a) - Q*(s, a)|`` over the given rows (states) and all actions."""
+    if q.shape != q_star.shape:
+        raise ValueError(f"Q has shape {q.shape} but Q* has shape {q_star.shape}")
+    return float(np.mean(np.abs(q - q_star)))
+
+
+class QErrorCallback(BaseCallback):
+    """Log ``q_error/mean_abs``: mean |Q(s,a) - Q*(s,a)| over non-terminal states (paper Figure 1a).
+
+    Needs an env with exact values (the gridworlds: ``optimal_q(gamma)`` and
+    ``non_terminal_states()``) whose observation of a state is its index. Q* uses the model's gamma.
+    ``history`` keeps ``(timesteps, q_error)`` pairs.
+
+    Args:
+        eval_freq: measure every this many callback calls.
+    """
+
+    def __init__(self, eval_freq: int = 1000, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if eval_freq < 1:
+            raise ValueError(f"eval_freq must be >= 1, got {eval_freq}")
+        self.eval_freq = eval_freq
+        self.history: list[tuple[int, float]] = []
+
+    def _init_callback(self) -> None:
+        assert self.training_env is not None
+        try:
+            self.states = np.asarray(self.training_env.env_method("non_terminal_states", indices=[0])[0])
+            q_star = np.asarray(self.training_env.env_method("optimal_q", self.model.gamma, indices=[0])[0])
+        except AttributeError:
+            raise ValueError("QErrorCallback needs an env with exact values (optimal_q), e.g. a DGQL gridworld") from None
+        self.q_star = q_star[self.states]
+
+    def measure(self) -> float:
+        """The current Q-error."""
+        return q_error(q_values(self.model, self.states), self.q_star)
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0:
+            error = self.measure()
+            self.history.append((self.num_timesteps, error))
+            self.logger.record("q_error/mean_abs", error)
+        return True
+
+
+class SuccessEvalCallback(BaseCallback):
+    """Evaluate success from a fixed env (e.g. the true start) every ``eval_freq`` calls; log ``eval/success``.
+
+    ``history`` keeps ``(timesteps, success)`` pairs. Unlike SB3's ``EvalCallback`` it reads
+    ``info["is_success"]`` only and keeps its results in memory, for experiment scripts.
+    """
+
+    def __init__(
+        self, eval_env: gym.Env[Any, Any] | VecEnv, eval_freq: int = 1000, n_eval_episodes: int = 10, verbose: int = 0
+    ) -> None:
+        super().__init__(verbose)
+        self.eval_env = BaseAlgorithm._wrap_env(eval_env)  # type: ignore[arg-type]
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.history: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0:
+            success, _ = evaluate_success(self.model, self.eval_env, self.n_eval_episodes)
+            self.history.append((self.num_timesteps, success))
+            self.logger.record("eval/success", success)
+        return True

@@ -1,0 +1,1 @@
+"""Experiment scripts that reproduce the paper's figures and tables."""

@@ -1,0 +1,340 @@
+"""Policies of QT-Opt: critics ``Q(s, a)`` over ``Box`` actions whose greedy action is found by CEM.
+
+A critic is a features extractor (shared by its ``n_critics`` heads) and heads that take
+``[features, action]``. The first layer of a head is split into a state part and an action part,
+``W [f; a] = W_f f + W_a a``, so that evaluating many actions of one state (CEM) computes the
+features, and the state part of the first layer, once per state: images go through the CNN once,
+only the actions go through the head ``num_samples`` times.
+
+Actions inside the policy are scaled to ``[-1, 1]`` (``squash_output=True``); ``predict`` returns
+them in the env's units, as for SB3's SAC/TD3.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    NatureCNN,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from dgql_sb3.cem import (
+    DEFAULT_NUM_ELITES,
+    DEFAULT_NUM_ITERATIONS,
+    DEFAULT_NUM_SAMPLES,
+    cem_maximize,
+    validate_cem_settings,
+)
+
+
+class StateActionHead(nn.Module):
+    """An MLP ``Q([f; a])`` whose first layer is split so the state part is computed once per state.
+
+    Args:
+        features_dim: size of the state features ``f``.
+        action_dim: size of the action ``a``.
+        net_arch: hidden layer sizes; ``[]`` gives a linear head.
+        activation_fn: activation after each hidden layer.
+    """
+
+    def __init__(
+        self, features_dim: int, action_dim: int, net_arch: list[int], activation_fn: type[nn.Module]
+    ) -> None:
+        super().__init__()
+        first = net_arch[0] if net_arch else 1
+        self.state_layer = nn.Linear(features_dim, first)
+        self.action_layer = nn.Linear(action_dim, first, bias=False)
+        layers: list[nn.Module] = []
+        if net_arch:
+            layers.append(activation_fn())
+            for size_in, size_out in zip(net_arch[:-1], net_arch[1:]):
+                layers += [nn.Linear(size_in, size_out), activation_fn()]
+            layers.append(nn.Linear(net_arch[-1], 1))
+        self.rest = nn.Sequential(*layers)
+
+    def state_part(self, features: th.Tensor) -> th.Tensor:
+        """``W_f f + b`` for features ``(B, F)``: the part of the first layer that ignores the action."""
+        return self.state_layer(features)
+
+    def from_state_part(self, state_part: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q values from a precomputed state part ``(B, H)`` and actions ``(B, A)`` or ``(B, N, A)``.
+
+        Returns ``(B,)`` or ``(B, N)``.
+        """
+        if actions.dim() == 3:
+            state_part = state_part[:, None, :]
+        return self.rest(state_part + self.action_layer(actions)).squeeze(-1)
+
+
+class ContinuousQNetwork(BaseModel):
+    """``n_critics`` Q-functions ``Q_i(s, a)`` on one features extractor (its features computed once).
+
+    Args:
+        observation_space: the observation space.
+        action_space: the ``Box`` action space (actions enter scaled to ``[-1, 1]``).
+        net_arch: hidden layers of each head.
+        features_extractor: the features extractor (CNN for images, flatten otherwise).
+        features_dim: its output size.
+        activation_fn: activation of the heads.
+        normalize_images: divide images by 255.
+        n_critics: number of heads (2 for clipped double Q).
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
+        self.action_dim = get_action_dim(action_space)
+        self.n_critics = n_critics
+        self.heads = nn.ModuleList(
+            StateActionHead(features_dim, self.action_dim, net_arch, activation_fn) for _ in range(n_critics)
+        )
+
+    def features(self, obs: PyTorchObs) -> th.Tensor:
+        """State features ``(B, F)`` (preprocessing included)."""
+        return self.extract_features(obs, self.features_extractor)
+
+    def state_parts(self, features: th.Tensor) -> list[th.Tensor]:
+        """Per head, the action-independent part of its first layer, ``(B, H)``."""
+        return [head.state_part(features) for head in self.heads]
+
+    def q_from_parts(self, parts: list[th.Tensor], actions: th.Tensor, critics: int | None = None) -> th.Tensor:
+        """Q values ``(n, B)`` or ``(n, B, N)`` of the first ``critics`` heads (all when ``None``)."""
+        count = self.n_critics if critics is None else critics
+        return th.stack([self.heads[i].from_state_part(parts[i], actions) for i in range(count)])
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """All heads' ``Q(s, a)`` for actions ``(B, A)``: shape ``(n_critics, B)``."""
+        return self.q_from_parts(self.state_parts(self.features(obs)), actions)
+
+
+class QTOptPolicy(BasePolicy):
+    """Critic and target critic of QT-Opt; the policy is ``argmax_a Q_1(s, a)`` by CEM.
+
+    Args:
+        observation_space: the observation space.
+        action_space: a ``Box`` action space.
+        lr_schedule: learning rate schedule (its value at 1 is the initial rate).
+        net_arch: hidden layers of each Q head (default ``[256, 256]``; ``[]`` after a ``NatureCNN``
+            means one linear layer on the CNN features and the action).
+        activation_fn: activation of the heads.
+        features_extractor_class: features extractor (``FlattenExtractor``, ``NatureCNN``, ...).
+        features_extractor_kwargs: its kwargs.
+        normalize_images: divide images by 255.
+        optimizer_class: optimizer of the critic.
+        optimizer_kwargs: its kwargs, learning rate excluded.
+        n_critics: Q heads; the TD target is the minimum over the target heads (clipped double Q).
+        cem_samples: CEM samples per iteration (paper: 64).
+        cem_elites: CEM elites (paper: 6).
+        cem_iterations: CEM iterations (paper: 2).
+        cem_seed: seed of the generator used for deterministic predictions, so that
+            ``predict(obs, deterministic=True)`` is a function of the weights and ``obs`` only.
+    """
+
+    q_net: ContinuousQNetwork
+    q_net_target: ContinuousQNetwork
+    action_space: spaces.Box
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        cem_samples: int = DEFAULT_NUM_SAMPLES,
+        cem_elites: int = DEFAULT_NUM_ELITES,
+        cem_iterations: int = DEFAULT_NUM_ITERATIONS,
+        cem_seed: int = 0,
+    ) -> None:
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"QT-Opt needs a Box action space, got {action_space}; use DQN for Discrete actions")
+        if n_critics < 1:
+            raise ValueError(f"n_critics must be >= 1, got {n_critics}")
+        validate_cem_settings(cem_samples, cem_elites, cem_iterations)
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
+            squash_output=True,
+        )
+        if net_arch is None:
+            net_arch = [] if features_extractor_class == NatureCNN else [256, 256]
+        self.net_arch = net_arch
+        self.activation_fn = activation_fn
+        self.n_critics = n_critics
+        self.cem_samples = cem_samples
+        self.cem_elites = cem_elites
+        self.cem_iterations = cem_iterations
+        self.cem_seed = cem_seed
+        self._build(lr_schedule)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.q_net = self.make_q_net()
+        self.q_net_target = self.make_q_net()
+        self.q_net_target.load_state_dict(self.q_net.state_dict())
+        self.q_net_target.set_training_mode(False)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def make_q_net(self) -> ContinuousQNetwork:
+        """A fresh critic with its own features extractor."""
+        features_extractor = self.make_features_extractor()
+        return ContinuousQNetwork(
+            self.observation_space,
+            self.action_space,
+            net_arch=self.net_arch,
+            features_extractor=features_extractor,
+            features_dim=features_extractor.features_dim,
+            activation_fn=self.activation_fn,
+            normalize_images=self.normalize_images,
+            n_critics=self.n_critics,
+        ).to(self.device)
+
+    def greedy_actions(
+        self, q_net: ContinuousQNetwork, features: th.Tensor, generator: th.Generator | None = None
+    ) -> tuple[th.Tensor, th.Tensor, list[th.Tensor]]:
+        """CEM argmax of the first head of ``q_net`` for features ``(B, F)``.
+
+        Returns the scaled actions ``(B, A)``, the first head's value there ``(B,)``, and the heads'
+        state parts (for evaluating other heads at the same actions without recomputing them).
+        """
+        parts = q_net.state_parts(features)
+        first = q_net.heads[0]
+        result = cem_maximize(
+            lambda actions: first.from_state_part(parts[0], actions),
+            batch_size=features.shape[0],
+            action_dim=q_net.action_dim,
+            num_samples=self.cem_samples,
+            num_elites=self.cem_elites,
+            num_iterations=self.cem_iterations,
+            generator=generator,
+            device=features.device,
+            dtype=features.dtype,
+        )
+        return result.actions, result.values, parts
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        generator = None
+        if deterministic:
+            generator = th.Generator(device=self.device).manual_seed(self.cem_seed)
+        actions, _, _ = self.greedy_actions(self.q_net, self.q_net.features(observation), generator)
+        return actions
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.q_net.set_training_mode(mode)
+        self.training = mode
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                lr_schedule=self._dummy_schedule,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+                features_extractor_class=self.features_extractor_class,
+                features_extractor_kwargs=self.features_extractor_kwargs,
+                n_critics=self.n_critics,
+                cem_samples=self.cem_samples,
+                cem_elites=self.cem_elites,
+                cem_iterations=self.cem_iterations,
+                cem_seed=self.cem_seed,
+            )
+        )
+        return data
+
+
+MlpPolicy = QTOptPolicy
+
+
+class CnnPolicy(QTOptPolicy):
+    """:class:`QTOptPolicy` with a ``NatureCNN`` features extractor, for image observations."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        cem_samples: int = DEFAULT_NUM_SAMPLES,
+        cem_elites: int = DEFAULT_NUM_ELITES,
+        cem_iterations: int = DEFAULT_NUM_ITERATIONS,
+        cem_seed: int = 0,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
+            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,
+            cem_samples, cem_elites, cem_iterations, cem_seed,
+        )  # fmt: skip
+
+
+class MultiInputPolicy(QTOptPolicy):
+    """:class:`QTOptPolicy` with a ``CombinedExtractor``, for ``Dict`` observations."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        cem_samples: int = DEFAULT_NUM_SAMPLES,
+        cem_elites: int = DEFAULT_NUM_ELITES,
+        cem_iterations: int = DEFAULT_NUM_ITERATIONS,
+        cem_seed: int = 0,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
+            features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,
+            cem_samples, cem_elites, cem_iterations, cem_seed,
+        )  # fmt: skip
