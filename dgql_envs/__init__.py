@@ -15,7 +15,7 @@ import gymnasium as gym
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
 from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length
-from dgql_envs.wrappers import DemoReplayCurriculum, make_curriculum_env, make_replay_env
+from dgql_envs.wrappers import DemoReplayCurriculum, SuccessFromReturn, make_curriculum_env, make_replay_env
 
 __version__ = "0.1.0"
 
@@ -77,6 +77,20 @@ for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
         max_episode_steps=_limit,
     )
 
+# BinGrasp (paper A.1.2): robosuite + MuJoCo, imported only when one of these ids is made, so the
+# gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
+# given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and
+# state ids share dynamics and demo sets; `...Replay-v0` load demos/bingrasp_100.npz by default.
+from dgql_envs.bingrasp import BINGRASP_IDS, make_bingrasp  # noqa: E402  (no robosuite import)
+
+for _env_id, (_observation, _shipped) in BINGRASP_IDS.items():
+    gym.register(
+        id=_env_id,
+        entry_point=make_bingrasp,
+        kwargs={"observation": _observation, "shipped_demos": _shipped},
+        max_episode_steps=None,
+    )
+
 __all__ = [
     "DEMOS_DIR",
     "GRIDWORLDS",
@@ -86,6 +100,7 @@ __all__ = [
     "DemoReplayCurriculum",
     "DemoSet",
     "EnvMaker",
+    "SuccessFromReturn",
     "__version__",
     "default_num_stages",
     "load_demos",

@@ -1,13 +1,16 @@
 """Make demo sets: ``python -m dgql_envs.make_demos gridworld [--out demos/]``.
 
 ``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
+``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
+``DGQL/BinGrasp-v0`` with a progress bar (about 4 demos/s on one core).
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,10 +21,14 @@ from dgql_envs.gridworld.base import GridWorldEnv
 from dgql_envs.wrappers import effective_kwargs
 
 
-def gridworld_demo_set(env_id: str, seed: int = 0) -> DemoSet:
-    """A set holding one shortest-path demo of the gridworld ``env_id``, checked by rolling it out."""
+def gridworld_demo_set(env_id: str, seed: int = 0, env_kwargs: Mapping[str, Any] | None = None) -> DemoSet:
+    """A set holding one shortest-path demo of the gridworld ``env_id``, checked by rolling it out.
+
+    ``env_kwargs`` (e.g. ``{"length": 8}`` for the line grid) go to the env and are recorded.
+    """
     env_cls = dgql_envs.GRIDWORLDS[env_id][0]
-    env = gym.make(env_id)
+    env_kwargs = dict(env_kwargs or {})
+    env = gym.make(env_id, **env_kwargs)
     base = env.unwrapped
     assert isinstance(base, GridWorldEnv)
     actions = base.shortest_path_actions()
@@ -44,7 +51,7 @@ def gridworld_demo_set(env_id: str, seed: int = 0) -> DemoSet:
     )
     return DemoSet(
         env_id=env_id,
-        env_kwargs={k: v for k, v in effective_kwargs(env_cls, {}).items() if k != "render_mode"},
+        env_kwargs={k: v for k, v in effective_kwargs(env_cls, env_kwargs).items() if k != "render_mode"},
         demos=(demo,),
         package_version=dgql_envs.__version__,
     )
@@ -55,7 +62,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="kind", required=True)
     grid = sub.add_parser("gridworld", help="one shortest-path demo per gridworld id")
     grid.add_argument("--out", type=Path, default=dgql_envs.DEMOS_DIR, help="folder to write into")
+    grasp = sub.add_parser("bingrasp", help="scripted-expert demos of DGQL/BinGrasp-v0 (needs robosuite)")
+    grasp.add_argument("--episodes", type=int, default=100, help="number of successful demos in the set")
+    grasp.add_argument("--seed", type=int, default=0, help="first scene seed (scenes seed, seed+1, ...)")
+    grasp.add_argument("--out", type=Path, default=None, help="file to write (default demos/bingrasp_N.npz)")
     args = parser.parse_args(argv)
+    if args.kind == "bingrasp":
+        from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
+
+        out = args.out or dgql_envs.DEMOS_DIR / f"bingrasp_{args.episodes}.npz"
+        demo_set = record_demo_set(args.episodes, seed=args.seed)
+        path = save_demos(demo_set, out)
+        tried = demo_set.extras["scenes_tried"]
+        print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {path} ({tried} scenes tried)")
     if args.kind == "gridworld":
         for env_id, (_cls, _limit, demo_file) in dgql_envs.GRIDWORLDS.items():
             path = save_demos(gridworld_demo_set(env_id), args.out / demo_file)

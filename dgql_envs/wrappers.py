@@ -115,7 +115,7 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
                 "the wrapper needs observe() to read the state reached"
             )
 
-    @property
+    @property  # type: ignore[override]
     def spec(self) -> EnvSpec | None:
         """The inner env's spec: for the registered ids this wrapper is part of the entry point."""
         return self.env.spec
@@ -137,13 +137,15 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         index = int(self._rng.integers(len(self.demos)))
         demo = self.demos[index]
         steps = replay_length(len(demo), self._stage, self.num_stages)
-        replay_steps = 0
-        for attempt in range(1, self.max_replay_attempts + 1):
+        replay_steps = attempts = 0
+        while attempts < self.max_replay_attempts:
+            attempts += 1
             obs, info = self._reset_to_start(demo, options)
             ended = False
             for action in demo.actions[:steps]:
                 replay_steps += 1
-                ended, obs, info = self._replay_one(noisy_action(action, self.action_space, self.replay_noise, self._rng))
+                noisy = noisy_action(action, self.action_space, self.replay_noise, self._rng)
+                ended, obs, info = self._replay_one(noisy)
                 if ended:
                     break
             if not ended:
@@ -160,7 +162,7 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
             curriculum_stage=self._stage,
             demo_index=index,
             replay_steps=replay_steps,
-            replay_attempts=attempt,
+            replay_attempts=attempts,
             replay_fallback=fallback,
         )
         return obs, info
@@ -259,3 +261,33 @@ def make_replay_env(
     if limit is not None:
         env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)
     return env
+
+
+class SuccessFromReturn(gym.Wrapper[Any, Any, Any, Any]):
+    """Add ``info["is_success"]`` (episode return so far >= ``min_return``) to an env that lacks it.
+
+    The curriculum callback reads success from ``info["is_success"]``; most Gymnasium envs (e.g.
+    FrozenLake, whose return is 1 exactly when the goal is reached) do not set it.
+
+    Example:
+        >>> env = SuccessFromReturn(gym.make("FrozenLake-v1"), min_return=1.0)
+        >>> env.reset(seed=0)[1]["is_success"]
+        False
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], min_return: float) -> None:
+        super().__init__(env)
+        if not np.isfinite(min_return):
+            raise ValueError(f"min_return must be a finite number, got {min_return!r}")
+        self.min_return = float(min_return)
+        self._return = 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._return = 0.0
+        return obs, {**info, "is_success": False}
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._return += float(reward)
+        return obs, reward, terminated, truncated, {**info, "is_success": self._return >= self.min_return}

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -65,6 +66,19 @@ class DemoTransitions:
         return len(self.actions)
 
 
+def resolve_demo_path(demos: DemoSource) -> DemoSource:
+    """A relative demo path that does not exist from the working folder is tried from the repository root.
+
+    So ``demos: demos/linegrid.npz`` in a hyperparameter file works from any folder.
+    """
+    if isinstance(demos, DemoSet):
+        return demos
+    path = Path(demos)
+    if not path.is_absolute() and not path.exists() and (dgql_envs.DEMOS_DIR.parent / path).is_file():
+        return dgql_envs.DEMOS_DIR.parent / path
+    return demos
+
+
 def demo_transitions(
     demos: DemoSource,
     env_id: str | None = None,
@@ -78,7 +92,7 @@ def demo_transitions(
     lifted for the replay.
 
     Args:
-        demos: a demo set or the path of one.
+        demos: a demo set or the path of one (see :func:`resolve_demo_path`).
         env_id: the env to replay in; ``None`` uses the set's ``env_id``. Another id with the same
             dynamics gives the demos in its observations (e.g. demos recorded on
             ``DGQL/BinGrasp-v0`` replayed in ``DGQL/BinGraspState-v0``).
@@ -91,7 +105,7 @@ def demo_transitions(
             success, or an episode that ends before the demo does.
         ValueError: a ``Dict`` observation space (not supported yet).
     """
-    demo_set: DemoSet = load_demos(demos)
+    demo_set: DemoSet = load_demos(resolve_demo_path(demos))
     if env_id is None:
         env_id, kwargs = demo_set.env_id, dict(demo_set.env_kwargs if env_kwargs is None else env_kwargs)
     else:
@@ -104,7 +118,9 @@ def demo_transitions(
     demo_set.check_compatible(None, env.action_space)
     base = env.unwrapped
     restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
-    columns: dict[str, list[Any]] = {name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")}
+    columns: dict[str, list[Any]] = {
+        name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")
+    }
     try:
         for index, demo in enumerate(demo_set):
             obs, info = env.reset(seed=demo.reset_seed)
@@ -116,7 +132,8 @@ def demo_transitions(
             for step, action in enumerate(demo.actions):
                 if terminated or truncated:
                     raise DemoMismatchError(
-                        f"demo {index} has {len(demo)} actions but its replay in {env_id!r} ended after {step}; "
+                        f"demo {index} has {len(demo)} actions but replaying it in {env_id!r} ended after "
+                        f"{step}: "
                         "the demo was recorded with other dynamics (env kwargs) or another version"
                     )
                 next_obs, reward, terminated, truncated, info = env.step(action)
@@ -286,7 +303,7 @@ class DemoMixReplayBuffer(ReplayBuffer):
             return demo
         online = super().sample(batch_size - n_demo, env=env)
         # Both parts are plain 1-step buffers (no n-step discounts), so the fields concatenate.
-        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(online[:5], demo[:5])))
+        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(online[:5], demo[:5], strict=True)))
 
 
 def add_demos_to_buffer(
@@ -322,7 +339,6 @@ class DemoLearnerMixin:
     replay_buffer: ReplayBuffer | None
     num_demo_transitions: int = 0
     _demos_added: bool = False
-    _logger: Logger | None
 
     def _add_demos_once(self) -> None:
         if self._demos_added or self.demos is None:
@@ -341,15 +357,19 @@ class DemoLearnerMixin:
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_demos_added"]  # type: ignore[misc]
 
-    def pretrain(self: SelfDemoLearner, gradient_steps: int, batch_size: int | None = None) -> SelfDemoLearner:
-        """Offline training: ``gradient_steps`` updates on the replay buffer (the demos before any online data).
+    def pretrain(
+        self: SelfDemoLearner, gradient_steps: int, batch_size: int | None = None
+    ) -> SelfDemoLearner:
+        """Offline training: ``gradient_steps`` updates on the replay buffer (before online data: the demos).
 
         Records under ``train/`` like online training (into a silent logger if ``learn`` has not set one).
         """
         if gradient_steps < 1:
             raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
         if self.demos is None and (self.replay_buffer is None or self.replay_buffer.size() == 0):
-            raise ValueError("pretrain needs demos=... (or a filled replay buffer): there is nothing to learn from")
+            raise ValueError(
+                "pretrain needs demos=... (or a filled replay buffer): there is nothing to learn from"
+            )
         self._add_demos_once()
         if getattr(self, "_logger", None) is None:
             # Not set_logger: that would stop a later learn() from setting up its own logger.

@@ -34,9 +34,7 @@ def evaluate_success(
         if locals_["done"]:
             info = locals_["info"]
             if "is_success" not in info:
-                raise KeyError(
-                    "the eval env must put info['is_success'] at every episode end (DGQL envs do)"
-                )
+                raise KeyError("the eval env must put info['is_success'] at every episode end (DGQL envs do)")
             successes.append(bool(info["is_success"]))
 
     evaluate_policy(model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, callback=_track)
@@ -74,8 +72,9 @@ def make_eval_env_like(training_env: VecEnv, seed: int | None = None) -> VecEnv:
 class CurriculumCallback(BaseCallback):
     """Evaluate at the current stage and step the DGQL curriculum back once success >= ``threshold``.
 
-    Paper, Algorithm 1, lines 19-22: every ``eval_freq`` calls, run ``n_eval_episodes`` in the eval
-    env at stage ``L``; if the success rate is at least ``threshold`` (beta) and ``L > 0``, move every
+    Paper, Algorithm 1, lines 19-22: every ``eval_freq`` calls (or, with ``eval_every_episodes``,
+    after every that many finished training episodes, as in Algorithm 1 where it is 1), run
+    ``n_eval_episodes`` in the eval env at stage ``L``; if the success rate is at least ``threshold`` (beta) and ``L > 0``, move every
     training and eval env to ``L - 1`` (one stage per evaluation). The stage is stored on the model
     (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage.
 
@@ -86,6 +85,8 @@ class CurriculumCallback(BaseCallback):
     Args:
         threshold: beta, the success rate needed to move one stage back, in (0, 1].
         eval_freq: evaluate every this many callback calls (one call = one step of every env).
+        eval_every_episodes: if set, evaluate after every this many finished training episodes
+            instead (``eval_freq`` is then ignored).
         n_eval_episodes: episodes per evaluation.
         eval_env: env to evaluate in; ``None`` rebuilds one from the training env's spec.
         deterministic: evaluate the greedy policy.
@@ -99,13 +100,20 @@ class CurriculumCallback(BaseCallback):
         n_eval_episodes: int = 10,
         eval_env: gym.Env[Any, Any] | VecEnv | None = None,
         deterministic: bool = True,
+        eval_every_episodes: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        if eval_every_episodes is not None and eval_every_episodes < 1:
+            raise ValueError(f"eval_every_episodes must be >= 1 or None, got {eval_every_episodes}")
+        self.eval_every_episodes = eval_every_episodes
+        self._episodes_since_eval = 0
         if not 0 < threshold <= 1:
             raise ValueError(f"threshold (beta) must be in (0, 1], got {threshold}")
         if eval_freq < 1 or n_eval_episodes < 1:
-            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
+            raise ValueError(
+                f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}"
+            )
         self.threshold = threshold
         self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
@@ -146,8 +154,17 @@ class CurriculumCallback(BaseCallback):
         assert self.training_env is not None
         return int(sum(self.training_env.get_attr("total_replay_steps")))
 
+    def _due(self) -> bool:
+        if self.eval_every_episodes is None:
+            return self.n_calls % self.eval_freq == 0
+        self._episodes_since_eval += int(np.sum(self.locals["dones"]))
+        if self._episodes_since_eval < self.eval_every_episodes:
+            return False
+        self._episodes_since_eval = 0
+        return True
+
     def _on_step(self) -> bool:
-        if self.n_calls % self.eval_freq != 0:
+        if not self._due():
             return True
         assert self.training_env is not None and self.eval_env is not None
         if isinstance(self.eval_env, VecNormalize) or unwrap_vec_wrapper(self.eval_env, VecNormalize):
@@ -161,7 +178,9 @@ class CurriculumCallback(BaseCallback):
                 print(f"curriculum: success {success:.2f} at stage {evaluated_stage}, now stage {self.stage}")
         replay = self.replay_steps()
         self.history.append(
-            CurriculumRecord(self.num_timesteps, replay, self.eval_steps, evaluated_stage, success, self.stage)
+            CurriculumRecord(
+                self.num_timesteps, replay, self.eval_steps, evaluated_stage, success, self.stage
+            )
         )
         self.logger.record("curriculum/stage", self.stage)
         self.logger.record("curriculum/success", success)
@@ -221,9 +240,12 @@ class QErrorCallback(BaseCallback):
         assert self.training_env is not None
         try:
             self.states = np.asarray(self.training_env.env_method("non_terminal_states", indices=[0])[0])
-            q_star = np.asarray(self.training_env.env_method("optimal_q", self.model.gamma, indices=[0])[0])
+            gamma = float(self.model.gamma)  # type: ignore[attr-defined]  # every Q-learning model has one
+            q_star = np.asarray(self.training_env.env_method("optimal_q", gamma, indices=[0])[0])
         except AttributeError:
-            raise ValueError("QErrorCallback needs an env with exact values (optimal_q), e.g. a DGQL gridworld") from None
+            raise ValueError(
+                "QErrorCallback needs an env with exact values (optimal_q), e.g. a DGQL gridworld"
+            ) from None
         self.q_star = q_star[self.states]
 
     def measure(self) -> float:
@@ -246,7 +268,11 @@ class SuccessEvalCallback(BaseCallback):
     """
 
     def __init__(
-        self, eval_env: gym.Env[Any, Any] | VecEnv, eval_freq: int = 1000, n_eval_episodes: int = 10, verbose: int = 0
+        self,
+        eval_env: gym.Env[Any, Any] | VecEnv,
+        eval_freq: int = 1000,
+        n_eval_episodes: int = 10,
+        verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         self.eval_env = BaseAlgorithm._wrap_env(eval_env)  # type: ignore[arg-type]

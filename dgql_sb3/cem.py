@@ -37,7 +37,11 @@ class CEMResult(NamedTuple):
 
 def validate_cem_settings(num_samples: int, num_elites: int, num_iterations: int) -> None:
     """Raise ``ValueError`` unless ``1 <= num_elites <= num_samples`` and ``num_iterations >= 1``."""
-    for name, value in (("num_samples", num_samples), ("num_elites", num_elites), ("num_iterations", num_iterations)):
+    for name, value in (
+        ("num_samples", num_samples),
+        ("num_elites", num_elites),
+        ("num_iterations", num_iterations),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"CEM {name} must be an integer >= 1, got {value!r}")
     if num_elites > num_samples:

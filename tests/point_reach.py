@@ -16,6 +16,7 @@ import dgql_envs
 from dgql_envs.demos import Demo, DemoSet
 
 ENV_ID = "DGQLTest/PointReach-v0"
+IMAGE_ENV_ID = "DGQLTest/PointReachImage-v0"
 
 
 class PointReachEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -51,7 +52,9 @@ class PointReachEnv(gym.Env[np.ndarray, np.ndarray]):
     def _obs(self) -> tuple[np.ndarray, dict[str, Any]]:
         return np.array([self._x], dtype=np.float32), {"is_success": abs(self._x) < 0.1}
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self._x = float(self.np_random.uniform(0.5, 1.0) * self.np_random.choice([-1.0, 1.0]))
         return self._obs()
@@ -63,8 +66,22 @@ class PointReachEnv(gym.Env[np.ndarray, np.ndarray]):
         return obs, -abs(self._x), False, False, info
 
 
+class PointReachImageEnv(PointReachEnv):
+    """:class:`PointReachEnv` seen as a ``(36, 36, 3)`` uint8 image (a bright column at the point)."""
+
+    def __init__(self, render_mode: str | None = None) -> None:
+        super().__init__(render_mode)
+        self.observation_space = spaces.Box(0, 255, (36, 36, 3), np.uint8)  # type: ignore[assignment]
+
+    def _obs(self) -> tuple[np.ndarray, dict[str, Any]]:
+        image = np.zeros((36, 36, 3), dtype=np.uint8)
+        image[:, int(round((self._x + 1) * 17.5))] = 255
+        return image, {"is_success": abs(self._x) < 0.1}
+
+
 if ENV_ID not in gym.registry:
     gym.register(ENV_ID, entry_point=PointReachEnv, max_episode_steps=10)
+    gym.register(IMAGE_ENV_ID, entry_point=PointReachImageEnv, max_episode_steps=10)
 
 
 def controller_demos(gain: float, num_demos: int = 10, steps: int = 10, seed: int = 0) -> DemoSet:
@@ -104,3 +121,25 @@ def mean_return(model: Any, episodes: int = 20, seed: int = 1000) -> float:
             total += float(reward)
             done = terminated or truncated
     return total / episodes
+
+
+def assert_same_predictions(model: Any, loaded: Any, observations: np.ndarray) -> None:
+    """``model`` and ``loaded`` give the same deterministic actions for a batch of observations."""
+    expected, _ = model.predict(observations, deterministic=True)
+    actual, _ = loaded.predict(observations, deterministic=True)
+    np.testing.assert_array_equal(expected, actual)
+
+
+def bingrasp_ids() -> list[str]:
+    """The BinGrasp ids to smoke-test, or a skip if robosuite or the ids are missing."""
+    import os
+
+    import pytest
+
+    # MuJoCo picks its GL backend when first imported: headless EGL, as dgql_envs.bingrasp does.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    pytest.importorskip("robosuite")
+    ids = ["DGQL/BinGrasp-v0", "DGQL/BinGraspState-v0"]
+    if any(env_id not in gym.registry for env_id in ids):
+        pytest.skip("the BinGrasp ids are not registered yet")
+    return ids

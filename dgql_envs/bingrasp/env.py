@@ -18,9 +18,14 @@ from dgql_envs.bingrasp.task import (
     BinGraspTask,
 )
 
+#: Steps per episode: 2.5 times the scripted expert's median episode (40 steps).
+DEFAULT_TIME_LIMIT = 100
 #: Per unit of action: the largest gripper displacement (m) and yaw change (rad) of one step.
-MAX_TRANSLATION = 0.06
-MAX_YAW = 0.6
+MAX_TRANSLATION = 0.03
+MAX_YAW = 0.2
+#: How far the controller's target may lead the grip point: position (m) and yaw (rad).
+MAX_LEAD = 0.05
+MAX_YAW_LEAD = 0.5
 #: Yaw targets are kept in this range (rad) around the top-down grasp; a parallel gripper repeats every pi.
 YAW_LIMIT = np.pi / 2
 #: The box the gripper's target is clipped to (world frame, m): above the bins, fingertips off the floor.
@@ -132,9 +137,10 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * v0: initial version.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
-    #: Constructor kwargs that do not change the dynamics: demos recorded with one value replay with any.
-    DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = ("observation", "image_size", "render_detail")
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    #: Constructor kwargs that do not change the dynamics: demos recorded with one value replay with any
+    #: (replayed steps do not count towards ``time_limit``).
+    DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = ("observation", "image_size", "render_detail", "time_limit")
     render_size: ClassVar[int] = 256
 
     def __init__(
@@ -142,7 +148,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         observation: str = "image",
         image_size: int = 64,
         render_detail: str = "collision",
-        time_limit: int = 100,
+        time_limit: int = DEFAULT_TIME_LIMIT,
         render_mode: str | None = None,
     ) -> None:
         if observation not in _OBSERVATIONS:
@@ -186,6 +192,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             self._scene_option.geomgroup[0] = 1  # bins, table and floor are collision geoms
             self._hide_robot_collision_geoms()
         self._scene_option.sitegroup[:] = 0
+        self._last_frame: tuple[tuple[int, bytes], np.ndarray] | None = None
         self._elapsed_steps = 0
 
     # -- set-up -----------------------------------------------------------------------------------
@@ -207,7 +214,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         model.geom_matid[robot] = -1  # a material would override the flat colour
         model.geom_rgba[robot] = _ROBOT_RGBA
         model.geom_rgba[gripper] = _GRIPPER_RGBA
-        for body_id, spec in zip(self.task.object_body_ids, OBJECT_SPECS):
+        for body_id, spec in zip(self.task.object_body_ids, OBJECT_SPECS, strict=True):
             mask = (model.geom_bodyid == body_id) & group0
             model.geom_matid[mask] = -1
             model.geom_rgba[mask] = spec.rgba
@@ -219,11 +226,14 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         model.geom_rgba[mask, 3] = 0.0
 
     # -- gym API ----------------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         # robosuite draws robot noise and placements from task.rng; make that our seeded generator.
         self.task.rng = self.np_random
         self.task.reset()
+        self._sync_controllers()
         self._elapsed_steps = 0
         return self.observe()
 
@@ -255,17 +265,25 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         if action[5] > 0:
             return True, False
-        data = self._data
-        position = data.site_xpos[self._grip_site]
-        target = np.clip(position + action[:3] * MAX_TRANSLATION, WORKSPACE_LOW, WORKSPACE_HIGH)
-        yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
-        target_yaw = float(np.clip(yaw + action[3] * MAX_YAW, -YAW_LIMIT, YAW_LIMIT))
+        # The target moves from the previous target (kept by robosuite's controller, reset to the
+        # grip point on reset and restore), not from the achieved pose: re-anchoring on the achieved
+        # pose lets gravity and tracking lag accumulate into drift. The target may lead the grip
+        # point by at most MAX_LEAD / MAX_YAW_LEAD: larger errors saturate the joint torques, and a
+        # saturated OSC swings the arm (a fast yaw turn would spin the forearm instead of the wrist).
+        controller = self._robot.part_controllers["right"]
+        position = self._data.site_xpos[self._grip_site]
+        target = np.clip(controller.goal_pos + action[:3] * MAX_TRANSLATION, position - MAX_LEAD, position + MAX_LEAD)
+        target = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
+        yaw = grasp_yaw(self._data.site_xmat[self._grip_site].reshape(3, 3))
+        target_yaw = grasp_yaw(controller.goal_ori) + action[3] * MAX_YAW
+        target_yaw = float(np.clip(target_yaw, max(yaw - MAX_YAW_LEAD, -YAW_LIMIT), min(yaw + MAX_YAW_LEAD, YAW_LIMIT)))
         orientation = rotation_vector(yaw_rotation(target_yaw) @ TOP_DOWN)
         command = np.concatenate([target, orientation, [1.0 if action[4] > 0 else -1.0]])
+        model, data, robot = self._model, self._data, self._robot
         for substep in range(self._substeps):
-            mujoco.mj_step1(self._model, data)
-            self._robot.control(command, policy_step=substep == 0)
-            mujoco.mj_step2(self._model, data)
+            mujoco.mj_step1(model, data)
+            robot.control(command, policy_step=substep == 0)
+            mujoco.mj_step2(model, data)
         return False, False
 
     def observe(self) -> tuple[np.ndarray, dict[str, Any]]:
@@ -298,12 +316,23 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         mujoco.mj_setState(self._model, self._data, state, STATE_SPEC)
         mujoco.mj_forward(self._model, self._data)
-        robot = self._robot
-        robot._load_controller()
+        self._robot._load_controller()
         self._gripper.current_action = np.zeros(self._gripper.dof)
-        robot.composite_controller.update_state()
-        robot.composite_controller.reset()
+        self._sync_controllers()
         self._elapsed_steps = 0
+
+    def _sync_controllers(self) -> None:
+        """Recompute the controllers' cached kinematics from the current state and aim them at it.
+
+        robosuite builds a controller before it sets the finger joints, and its first substep runs
+        on the Jacobians and mass matrix cached then; refreshing them here makes a restored state
+        and a freshly reset one step identically, bit for bit.
+        """
+        composite = self._robot.composite_controller
+        composite.update_state()
+        for controller in composite.part_controllers.values():
+            controller.update(force=True)
+        composite.reset()
 
     # -- observations -----------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:
@@ -314,7 +343,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             data.site_xpos[self._grip_site],
             [np.sin(yaw), np.cos(yaw)],
             data.qpos[self._finger_qpos],
-            self._gripper.current_action[1:2],
+            np.atleast_1d(self._gripper.current_action)[-1:],  # (1,) after a reset, (2,) after a step
         ]
         for body_id in self.task.object_body_ids:
             parts.append(data.xpos[body_id])
@@ -322,6 +351,16 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.concatenate(parts).astype(np.float32)
 
     def _render_camera(self, size: int) -> np.ndarray:
+        # The replay wrapper observes the seeded reset and then the restored demo start, which is
+        # the same scene: reuse the frame instead of rendering it twice.
+        key = (size, self._data.qpos.tobytes())
+        if self._last_frame is not None and self._last_frame[0] == key:
+            return self._last_frame[1].copy()
+        frame = self._draw(size)
+        self._last_frame = (key, frame)
+        return frame.copy()
+
+    def _draw(self, size: int) -> np.ndarray:
         renderer = self._renderers.get(size)
         if renderer is None:
             # Made on first use, so that an env built in a parent process holds no GL context.
@@ -339,6 +378,16 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     def grip_yaw(self) -> float:
         """Yaw of the gripper relative to :data:`TOP_DOWN`."""
         return grasp_yaw(self._data.site_xmat[self._grip_site].reshape(3, 3))
+
+    @property
+    def target_position(self) -> np.ndarray:
+        """Where the arm controller is driving the grip point (moved by the displacement actions)."""
+        return np.array(self._robot.part_controllers["right"].goal_pos)
+
+    @property
+    def target_yaw(self) -> float:
+        """The yaw the arm controller is turning the gripper to."""
+        return grasp_yaw(self._robot.part_controllers["right"].goal_ori)
 
     @property
     def finger_opening(self) -> float:

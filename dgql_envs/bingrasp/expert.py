@@ -8,11 +8,13 @@ so its actions can be stored as demos and replayed. Success over 200 seeded scen
 
 from __future__ import annotations
 
+import hashlib
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
-from dgql_envs.bingrasp.env import MAX_TRANSLATION, MAX_YAW, YAW_LIMIT, BinGraspEnv
+from dgql_envs.bingrasp.env import DEFAULT_TIME_LIMIT, MAX_TRANSLATION, MAX_YAW, YAW_LIMIT, BinGraspEnv
 from dgql_envs.bingrasp.task import (
     BIN_CENTERS_XY,
     BIN_FLOOR_TOP_Z,
@@ -21,6 +23,7 @@ from dgql_envs.bingrasp.task import (
     OBJECT_SPECS,
     ObjectSpec,
 )
+from dgql_envs.demos import Demo, DemoSet
 
 #: Open fingertips sit this far from the grip point along the closing axis (m).
 _FINGER_REACH = 0.05
@@ -49,11 +52,10 @@ class _Plan:
 
 
 class ScriptedGraspExpert:
-    """Proportional top-down grasping of the most isolated object.
+    """Top-down grasping of the object with the most room around the open fingers.
 
     Args:
         env: the (unwrapped) env to act in; the expert reads its simulator state.
-        gain: proportional gain from position error to the normalised displacement action.
 
     Example:
         >>> env = BinGraspEnv(observation="state")
@@ -68,9 +70,8 @@ class ScriptedGraspExpert:
         1.0
     """
 
-    def __init__(self, env: BinGraspEnv, gain: float = 2.0) -> None:
+    def __init__(self, env: BinGraspEnv) -> None:
         self.env = env
-        self.gain = gain
         self._phase = "above"
         self._phase_steps = 0
         self._plan: _Plan | None = None
@@ -87,7 +88,8 @@ class ScriptedGraspExpert:
         best: tuple[float, _Plan] | None = None
         for index, spec in enumerate(OBJECT_SPECS):
             for yaw in self._candidate_yaws(spec, quats[index]):
-                clearance = self._finger_clearance(index, yaw, positions)
+                # Clearance first; a centimetre of it is worth a radian of wrist turning.
+                clearance = self._finger_clearance(index, yaw, positions) - 0.01 * abs(yaw - self.env.grip_yaw)
                 grasp_z = max(positions[index, 2], BIN_FLOOR_TOP_Z + _GRASP_FLOOR_CLEARANCE)
                 if best is None or clearance > best[0] + 1e-9:
                     best = (clearance, _Plan(index, yaw, grasp_z))
@@ -136,11 +138,14 @@ class ScriptedGraspExpert:
             target = np.array([object_pos[0], object_pos[1], plan.grasp_z + _APPROACH_HEIGHT])
             error = target - grip_pos
             yaw_error = plan.yaw - env.grip_yaw
-            if (np.hypot(*error[:2]) < 0.006 and abs(error[2]) < 0.03 and abs(yaw_error) < 0.05) or self._phase_steps > 40:
+            if (
+                np.hypot(*error[:2]) < 0.006 and abs(error[2]) < 0.03 and abs(yaw_error) < 0.15
+            ) or self._phase_steps > 40:
                 self._next("descend")
         elif self._phase == "descend":
             target = np.array([object_pos[0], object_pos[1], plan.grasp_z])
-            if abs(grip_pos[2] - plan.grasp_z) < 0.006 or self._phase_steps > 25:
+            settled = abs(grip_pos[2] - plan.grasp_z) < 0.006 and abs(plan.yaw - env.grip_yaw) < 0.05
+            if settled or self._phase_steps > 25:
                 self._next("close")
         elif self._phase == "close":
             target = np.array([grip_pos[0], grip_pos[1], plan.grasp_z])
@@ -156,10 +161,12 @@ class ScriptedGraspExpert:
                 self._next("terminate")
         else:
             target, grip, terminate = grip_pos, 1.0, 1.0
+        # Move the controller's target (not the grip point) towards the goal: the arm then settles
+        # on it without the overshoot a loop closed over the tracking lag would have.
         action = np.zeros(6)
-        action[:3] = np.clip(self.gain * (target - grip_pos) / MAX_TRANSLATION, -1.0, 1.0)
+        action[:3] = np.clip((target - env.target_position) / MAX_TRANSLATION, -1.0, 1.0)
         yaw_target = float(np.clip(plan.yaw, -YAW_LIMIT, YAW_LIMIT))
-        action[3] = np.clip(self.gain * (yaw_target - env.grip_yaw) / MAX_YAW, -1.0, 1.0)
+        action[3] = np.clip((yaw_target - env.target_yaw) / MAX_YAW, -1.0, 1.0)
         action[4], action[5] = grip, terminate
         return action.astype(np.float32)
 
@@ -186,4 +193,72 @@ def run_expert_episode(env: BinGraspEnv, seed: int) -> tuple[np.ndarray, np.ndar
         actions.append(action)
         rewards.append(reward)
         done = terminated or truncated
-    return np.array(actions, dtype=np.float32), np.array(rewards, dtype=np.float64), rewards[-1] > 0, initial_state
+    return (
+        np.array(actions, dtype=np.float32),
+        np.array(rewards, dtype=np.float64),
+        rewards[-1] > 0,
+        initial_state,
+    )
+
+
+def model_fingerprint(env: BinGraspEnv) -> str:
+    """SHA-256 of the env's MuJoCo model XML with asset folders stripped (they differ per install)."""
+    xml = re.sub(r'file="[^"]*/([^/"]+)"', r'file="\1"', env.task.sim.model.get_xml())
+    return hashlib.sha256(xml.encode()).hexdigest()
+
+
+def record_demo_set(
+    num_demos: int, seed: int = 0, progress: bool = True, time_limit: int = DEFAULT_TIME_LIMIT
+) -> DemoSet:
+    """Expert demos of ``DGQL/BinGrasp-v0`` from scenes ``seed, seed + 1, ...``, successes only.
+
+    A scene whose expert episode fails is skipped (its seed is not used); the set holds
+    ``num_demos`` successful demos. Each stores its reset seed, the exact MuJoCo state after the
+    reset, the actions and rewards; no images (replay re-renders them). ``extras`` record the
+    model fingerprint, the simulator versions and how many scenes were tried.
+    """
+    from tqdm import tqdm
+
+    import dgql_envs
+    from dgql_envs.bingrasp import DEMO_ENV_ID
+    from dgql_envs.bingrasp._robosuite import mujoco, robosuite
+
+    if num_demos < 1:
+        raise ValueError(f"num_demos must be >= 1, got {num_demos}")
+    env = BinGraspEnv(observation="state", time_limit=time_limit)
+    demos: list[Demo] = []
+    tried = 0
+    with tqdm(total=num_demos, desc="BinGrasp expert demos", unit="demo", disable=not progress) as bar:
+        while len(demos) < num_demos:
+            reset_seed = seed + tried
+            tried += 1
+            actions, rewards, success, initial_state = run_expert_episode(env, reset_seed)
+            if not success:
+                continue
+            demos.append(
+                Demo(
+                    actions=actions,
+                    rewards=rewards,
+                    success=True,
+                    reset_seed=reset_seed,
+                    initial_state=initial_state,
+                )
+            )
+            bar.update(1)
+            bar.set_postfix(success_rate=f"{len(demos) / tried:.3f}")
+    extras = {
+        "model_sha256": model_fingerprint(env),
+        "robosuite_version": robosuite.__version__,
+        "mujoco_version": mujoco.__version__,
+        "initial_state": "mj_getState(mjSTATE_INTEGRATION)",
+        "scenes_tried": str(tried),
+        "expert_success_rate": f"{num_demos / tried:.4f}",
+    }
+    env.close()
+    return DemoSet(
+        env_id=DEMO_ENV_ID,
+        env_kwargs={"time_limit": time_limit},
+        demos=tuple(demos),
+        package_version=dgql_envs.__version__,
+        extras=extras,
+    )

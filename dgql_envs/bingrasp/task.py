@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from dgql_envs.bingrasp._robosuite import robosuite  # noqa: F401  (quiet import, MUJOCO_GL first)
+# isort: off
+from dgql_envs.bingrasp import _robosuite  # noqa: F401  (first: sets MUJOCO_GL, silences robosuite)
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.arenas import TableArena
 from robosuite.models.objects import BallObject, BoxObject, CylinderObject, MujocoObject
@@ -24,6 +25,8 @@ from robosuite.models.tasks import ManipulationTask
 from robosuite.utils.errors import RandomizationError
 from robosuite.utils.mjcf_utils import array_to_string
 from robosuite.utils.placement_samplers import ObjectPositionSampler
+
+# isort: on
 
 #: Table top height (m) and the bins' layout: three square bins side by side along y.
 TABLE_TOP_Z = 0.8
@@ -33,12 +36,12 @@ BIN_WALL_HALF_THICKNESS = 0.006
 BIN_WALL_HEIGHT = 0.05
 BIN_FLOOR_HALF_THICKNESS = 0.005
 BIN_FLOOR_TOP_Z = TABLE_TOP_Z + 2 * BIN_FLOOR_HALF_THICKNESS
-#: An object counts as lifted when its centre is this far above the bin floor (5 cm above the rims)...
+#: An object counts as lifted when its centre is this far above the bin floor (5 cm over the rims)...
 LIFT_HEIGHT = BIN_WALL_HEIGHT + 0.05
 #: ...and lies over the bins' footprint (xy, with this margin outside the outer walls).
 _FOOTPRINT_MARGIN = 0.02
 
-#: The over-the-shoulder camera: behind and to the left of the robot's base, looking at the middle bin.
+#: The over-the-shoulder camera: high above the robot's left shoulder, looking down at the bins.
 CAMERA_NAME = "overshoulder"
 CAMERA_POS = (-0.55, 0.75, 1.9)
 CAMERA_TARGET = (-0.07, 0.0, 0.84)
@@ -47,7 +50,7 @@ CAMERA_FOVY = 31.0
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """One graspable primitive. ``size`` is robosuite's: box half-extents, (radius, half-height), (radius,)."""
+    """One graspable primitive; ``size`` is robosuite's: half-extents, (radius, half-height) or (radius,)."""
 
     name: str
     kind: str  # "box" | "cylinder" | "ball"
@@ -105,9 +108,7 @@ class ThreeBinsArena(TableArena):
         wall_half_height = BIN_WALL_HEIGHT / 2
         outer = BIN_INNER_HALF + BIN_WALL_HALF_THICKNESS
         for index, (x, y) in enumerate(BIN_CENTERS_XY):
-            body = ET.SubElement(
-                self.worldbody, "body", name=f"bin{index}", pos=array_to_string((x, y, TABLE_TOP_Z))
-            )
+            body = ET.SubElement(self.worldbody, "body", name=f"bin{index}", pos=array_to_string((x, y, TABLE_TOP_Z)))
             colour = "0.35 0.28 0.22 1"
             walls = {
                 "floor": ((0, 0, BIN_FLOOR_HALF_THICKNESS), (outer, outer, BIN_FLOOR_HALF_THICKNESS)),
@@ -194,6 +195,9 @@ class BinGraspTask(ManipulationEnv):
         arm = controller["body_parts"]["right"]
         arm["input_type"] = "absolute"
         arm["input_ref_frame"] = "world"
+        arm["uncouple_pos_ori"] = (
+            False  # the full operational-space inertia: turning the wrist must not move the grip point
+        )
         arm["kp"] = 300  # stiffer than robosuite's 150: the grip point follows a target within a step or two
         self.objects = [make_object(spec) for spec in OBJECT_SPECS]
         super().__init__(

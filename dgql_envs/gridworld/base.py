@@ -65,7 +65,7 @@ class GridWorldEnv(gym.Env[np.int64, np.int64]):
     * v0: initial version.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "ansi"], "render_fps": 4}
+    metadata = {"render_modes": ["rgb_array", "ansi"], "render_fps": 4}
     cell_pixels: ClassVar[int] = 16
 
     def __init__(self, layout: Sequence[str], render_mode: str | None = None) -> None:
@@ -104,7 +104,9 @@ class GridWorldEnv(gym.Env[np.int64, np.int64]):
                     table[self._to_state(row, col), action] = self._to_state(r, c)
         return table
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.int64, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.int64, dict[str, Any]]:
         super().reset(seed=seed)
         self._state = self.start_state
         return self.observe()

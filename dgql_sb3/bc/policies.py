@@ -73,9 +73,15 @@ class BCPolicy(BasePolicy):
         self.activation_fn = activation_fn
         self.discrete = isinstance(action_space, spaces.Discrete)
         self.features_extractor = self.make_features_extractor()
-        out_dim = int(action_space.n) if isinstance(action_space, spaces.Discrete) else get_action_dim(action_space)
+        out_dim = (
+            int(action_space.n) if isinstance(action_space, spaces.Discrete) else get_action_dim(action_space)
+        )
         layers = create_mlp(
-            self.features_extractor.features_dim, out_dim, net_arch, activation_fn, squash_output=not self.discrete
+            self.features_extractor.features_dim,
+            out_dim,
+            net_arch,
+            activation_fn,
+            squash_output=not self.discrete,
         )
         self.action_net = nn.Sequential(*layers)
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
@@ -83,7 +89,7 @@ class BCPolicy(BasePolicy):
         )
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
-        """Logits ``(B, n)`` for ``Discrete`` actions; scaled actions ``(B, A)`` in ``[-1, 1]`` for ``Box``."""
+        """Logits ``(B, n)`` (``Discrete``) or scaled actions ``(B, A)`` in ``[-1, 1]`` (``Box``)."""
         return self.action_net(self.extract_features(obs, self.features_extractor))
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:

@@ -147,7 +147,7 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
                     return False
             return True
 
-    callbacks = [c for c in (curriculum, q_callback, Recorder()) if c is not None]
+    callbacks: list[BaseCallback] = [c for c in (curriculum, q_callback, Recorder()) if c is not None]
     start = time.perf_counter()
     model.learn(budget, callback=callbacks)
     result.seconds = time.perf_counter() - start
@@ -187,7 +187,8 @@ def summarise(runs: list[RunResult], args: Args) -> str:
         "",
         "## Env steps to reach success >= 0.8 from the true start (median [min, max] over seeds)",
         "",
-        "| layout | method | solved | env steps (incl. replay) | of which replay | curriculum-eval steps | DQN / DGQL |",
+        "| layout | method | solved | env steps (incl. replay) | of which replay | curriculum-eval steps "
+        "| DQN / DGQL |",
         "|---|---|---|---|---|---|---|",
     ]
     for layout in args.layouts:
@@ -231,7 +232,9 @@ def summarise(runs: list[RunResult], args: Args) -> str:
             for c in checkpoints:
                 values = [float(np.interp(c, r.env_steps, r.q_error)) for r in group if r.env_steps[-1] >= c]
                 cells.append(f"{np.median(values):.4f}" if values else "-")
-            lines.append(f"| {layout} | {'DGQL+DQN' if method == 'dgql' else 'DQN'} | " + " | ".join(cells) + " |")
+            lines.append(
+                f"| {layout} | {'DGQL+DQN' if method == 'dgql' else 'DQN'} | " + " | ".join(cells) + " |"
+            )
     seconds = sum(r.seconds for r in runs)
     lines += ["", f"Training time, all runs: {seconds / 60:.1f} CPU-minutes."]
     return "\n".join(lines) + "\n"
@@ -253,7 +256,9 @@ def plot(runs: list[RunResult], args: Args, path: Path) -> None:
             for row, key in enumerate(("q_error", "success")):
                 curves = np.array(
                     [
-                        np.interp(grid, r.env_steps, getattr(r, key), right=None if r.stopped_solved else np.nan)
+                        np.interp(
+                            grid, r.env_steps, getattr(r, key), right=None if r.stopped_solved else np.nan
+                        )
                         for r in group
                     ]
                 )
@@ -279,14 +284,17 @@ def plot(runs: list[RunResult], args: Args, path: Path) -> None:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(prog="python -m dgql_sb3.experiments.value_propagation", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m dgql_sb3.experiments.value_propagation",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):
             parser.add_argument(flag, action="store_true")
         elif f.name == "layouts":
-            parser.add_argument(flag, nargs="+", default=list(f.default))
+            parser.add_argument(flag, nargs="+", default=list(Args.layouts))
         else:
             kind = {"int": int, "float": float, "Path": Path}[str(f.type)]
             parser.add_argument(flag, type=kind, default=f.default)
@@ -294,8 +302,14 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     args = Args(**{**vars(namespace), "layouts": tuple(namespace.layouts)})
     if args.quick:
         args = dataclasses.replace(
-            args, layouts=args.layouts[:1], seeds=2, dgql_budget=1_000, dqn_budget=1_000, measure_every=250,
-            curriculum_eval_freq=100, n_eval_episodes=3,
+            args,
+            layouts=args.layouts[:1],
+            seeds=2,
+            dgql_budget=1_000,
+            dqn_budget=1_000,
+            measure_every=250,
+            curriculum_eval_freq=100,
+            n_eval_episodes=3,
         )
     return args
 
@@ -321,12 +335,19 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
         runs = [_run(job) for job in jobs]
     args.out.mkdir(parents=True, exist_ok=True)
     report = summarise(runs, args)
-    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
     report += f"\nReproduce: `{command.strip()}` (wall time here {time.perf_counter() - start:.0f} s).\n"
     (args.out / "value_propagation.md").write_text(report)
     plot(runs, args, args.out / "value_propagation.png")
     (args.out / "value_propagation.json").write_text(
-        json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "runs": [dataclasses.asdict(r) for r in runs]})
+        json.dumps(
+            {
+                "args": {k: str(v) for k, v in vars(args).items()},
+                "runs": [dataclasses.asdict(r) for r in runs],
+            }
+        )
     )
     print(report)
     return runs

@@ -56,7 +56,7 @@ class StateActionHead(nn.Module):
         layers: list[nn.Module] = []
         if net_arch:
             layers.append(activation_fn())
-            for size_in, size_out in zip(net_arch[:-1], net_arch[1:]):
+            for size_in, size_out in zip(net_arch[:-1], net_arch[1:], strict=True):
                 layers += [nn.Linear(size_in, size_out), activation_fn()]
             layers.append(nn.Linear(net_arch[-1], 1))
         self.rest = nn.Sequential(*layers)
@@ -103,11 +103,14 @@ class ContinuousQNetwork(BaseModel):
         n_critics: int = 2,
     ) -> None:
         super().__init__(
-            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+            observation_space,
+            action_space,
+            features_extractor=features_extractor,
+            normalize_images=normalize_images,
         )
         self.action_dim = get_action_dim(action_space)
         self.n_critics = n_critics
-        self.heads = nn.ModuleList(
+        self.heads: list[StateActionHead] = nn.ModuleList(  # type: ignore[assignment]
             StateActionHead(features_dim, self.action_dim, net_arch, activation_fn) for _ in range(n_critics)
         )
 
@@ -119,7 +122,9 @@ class ContinuousQNetwork(BaseModel):
         """Per head, the action-independent part of its first layer, ``(B, H)``."""
         return [head.state_part(features) for head in self.heads]
 
-    def q_from_parts(self, parts: list[th.Tensor], actions: th.Tensor, critics: int | None = None) -> th.Tensor:
+    def q_from_parts(
+        self, parts: list[th.Tensor], actions: th.Tensor, critics: int | None = None
+    ) -> th.Tensor:
         """Q values ``(n, B)`` or ``(n, B, N)`` of the first ``critics`` heads (all when ``None``)."""
         count = self.n_critics if critics is None else critics
         return th.stack([self.heads[i].from_state_part(parts[i], actions) for i in range(count)])
@@ -175,7 +180,9 @@ class QTOptPolicy(BasePolicy):
         cem_seed: int = 0,
     ) -> None:
         if not isinstance(action_space, spaces.Box):
-            raise ValueError(f"QT-Opt needs a Box action space, got {action_space}; use DQN for Discrete actions")
+            raise ValueError(
+                f"QT-Opt needs a Box action space, got {action_space}; use DQN for Discrete actions"
+            )
         if n_critics < 1:
             raise ValueError(f"n_critics must be >= 1, got {n_critics}")
         validate_cem_settings(cem_samples, cem_elites, cem_iterations)

@@ -105,9 +105,17 @@ class QTOpt(OffPolicyAlgorithm):
     ) -> None:
         if loss not in _LOSSES:
             raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
-        for name, eps in (("exploration_initial_eps", exploration_initial_eps), ("exploration_final_eps", exploration_final_eps)):
+        for name, eps in (
+            ("exploration_initial_eps", exploration_initial_eps),
+            ("exploration_final_eps", exploration_final_eps),
+        ):
             if not 0.0 <= eps <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {eps}")
+        action_space = getattr(env, "action_space", None)
+        if action_space is not None and not isinstance(action_space, spaces.Box):
+            raise ValueError(
+                f"QT-Opt needs a Box action space, got {action_space}; for Discrete actions use DQN or CQLDQN"
+            )
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
         super().__init__(
@@ -164,7 +172,7 @@ class QTOpt(OffPolicyAlgorithm):
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
     def td_target(self, data: ReplayBufferSamples) -> th.Tensor:
-        """Clipped double-Q TD target ``r + gamma (1 - d) min_i Q'_i(s', argmax_a Q'_1(s', a))``, shape ``(B,)``."""
+        """Clipped double-Q TD target ``r + gamma (1 - d) min_i Q'_i(s', argmax_a Q'_1(s', a))``, ``(B,)``."""
         discounts = data.discounts if data.discounts is not None else self.gamma
         with th.no_grad():
             features = self.q_net_target.features(data.next_observations)
@@ -180,7 +188,9 @@ class QTOpt(OffPolicyAlgorithm):
             return F.smooth_l1_loss(current_q, target, reduction="none").mean(dim=1).sum()
         return F.mse_loss(current_q, target, reduction="none").mean(dim=1).sum()
 
-    def extra_loss(self, data: ReplayBufferSamples, features: th.Tensor, current_q: th.Tensor) -> tuple[th.Tensor, dict[str, float]]:
+    def extra_loss(
+        self, data: ReplayBufferSamples, features: th.Tensor, current_q: th.Tensor
+    ) -> tuple[th.Tensor, dict[str, float]]:
         """A loss added to the TD loss (0 here; CQL adds its penalty) and values to log under ``train/``."""
         return current_q.new_zeros(()), {}
 
@@ -225,15 +235,17 @@ class QTOpt(OffPolicyAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """The CEM-greedy action; with ``deterministic=False``, a uniform random one with probability epsilon."""
+        """The CEM-greedy action; if not ``deterministic``, a uniform random one with probability epsilon."""
         action, state = self.policy.predict(observation, state, episode_start, deterministic)
+        single = len(self.action_space.shape or ())
         if not deterministic and self.exploration_rate > 0:
-            batch = action if action.ndim > len(self.action_space.shape) else action[None]
-            explore = np.random.rand(len(batch)) < self.exploration_rate
+            batch = action if action.ndim > single else action[None]
+            # The global generator, as SB3's DQN: set_random_seed(seed) seeds it.
+            explore = np.random.rand(len(batch)) < self.exploration_rate  # noqa: NPY002
             if explore.any():
                 batch = batch.copy()
                 batch[explore] = np.stack([self.action_space.sample() for _ in range(int(explore.sum()))])
-            action = batch if action.ndim > len(self.action_space.shape) else batch[0]
+            action = batch if action.ndim > single else batch[0]
         return action, state
 
     def learn(

@@ -1,0 +1,33 @@
+# dgql's everyday commands. `make setup` once on a fresh machine (installs Debian GL packages as root).
+PY := .venv/bin/python
+export MUJOCO_GL ?= egl
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: setup test test-fast lint study demos bench
+
+setup:
+	bash scripts/setup.sh
+
+## the whole test suite (CI runs this)
+test: setup
+	$(PY) -m pytest -q
+
+## the suite without the robosuite tests
+test-fast:
+	$(PY) -m pytest -q -m "not robot"
+
+lint:
+	$(PY) -m ruff check dgql_envs dgql_sb3 tests benchmarks
+	$(PY) -m mypy
+
+## the main job: DGQL vs DQN on every gridworld, 5 seeds; writes docs/value_propagation.{md,png,json}
+study: setup
+	$(PY) -m dgql_sb3.experiments.value_propagation
+
+## regenerate the shipped gridworld demos
+demos:
+	$(PY) -m dgql_envs.make_demos gridworld
+
+bench:
+	$(PY) benchmarks/bench_bingrasp.py
+	$(PY) benchmarks/bench_algorithms.py

@@ -1,0 +1,281 @@
+"""A guide policy instead of demos: the JSRL-style curriculum of paper A.2 (BC as guide policy).
+
+At curriculum stage ``L`` of ``K``, every ``reset()`` rolls the guide policy out for
+``h_L = floor(h * L / K)`` steps (the same arithmetic as demo replay, :func:`dgql_envs.replay.replay_length`),
+then hands the episode over to the learner. ``h`` is the guide's average number of steps to
+success, measured by :func:`measure_guide_horizon` unless given; ``K`` defaults to ``h + 1``, so
+stage ``K - 1`` starts one step short of where the guide usually succeeds and stage 0 is the true
+start. No reset to demo initial states is needed.
+
+The wrapper exposes the stage interface of :class:`dgql_envs.wrappers.DemoReplayCurriculum`
+(``curriculum_stage``, ``num_stages``, ``set_curriculum_stage``, ``total_replay_steps`` and the reset
+info keys), so :class:`dgql_sb3.callbacks.CurriculumCallback` drives it unchanged.
+
+Guide steps happen inside ``reset()``: a ``TimeLimit`` outside the wrapper does not count them.
+Where the env offers the replay protocol (``replay_step`` and ``observe`` on ``env.unwrapped``, as
+the DGQL envs do) the guide's actions go through ``replay_step``, so envs that count their own
+time limit (BinGrasp) do not count them either; otherwise they go through ``env.step``.
+
+**When the guide ends the episode** (reaches the goal, or fails) before its ``h_L`` steps: the env
+is reset with the same seed and the guide stops one step earlier than where it ended; after
+``max_guide_attempts`` such attempts the episode starts with no guide steps and
+``info["replay_fallback"]`` is True.
+
+Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``replay_steps`` (int, guide
+steps this reset, discarded attempts included), ``guide_steps`` (int, guide steps that led to
+the returned state), ``guide_steps_target`` (int, ``h_L``), ``replay_attempts`` (int),
+``replay_fallback`` (bool).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import os
+from typing import Any, Protocol, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.registration import EnvSpec
+from gymnasium.utils import seeding
+
+from dgql_envs.replay import replay_length, validate_stage
+
+
+class GuidePolicy(Protocol):
+    """Anything with SB3's ``predict``: a trained ``dgql_sb3.bc.BC`` or any SB3 model."""
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[Any, Any]: ...
+
+
+def load_guide(
+    path: str | os.PathLike[str], algo: str = "dgql_sb3.bc:BC", device: str = "cpu"
+) -> GuidePolicy:
+    """Load a saved SB3 model as a guide: ``algo`` names its class as ``"module:Class"``."""
+    module_name, _, class_name = algo.partition(":")
+    if not class_name:
+        raise ValueError(f"guide algo must be written 'module:Class', e.g. 'dgql_sb3.bc:BC', got {algo!r}")
+    cls = getattr(importlib.import_module(module_name), class_name)
+    return cls.load(path, device=device)  # type: ignore[no-any-return]
+
+
+def measure_guide_horizon(
+    env: gym.Env[Any, Any], guide: GuidePolicy, n_episodes: int = 10, seed: int = 0, max_steps: int = 1000
+) -> int:
+    """The guide's average number of steps to success (rounded up), over its successful episodes.
+
+    Args:
+        env: the env to run the guide in (the wrapped env, without curriculum).
+        guide: the guide policy (deterministic actions are used).
+        n_episodes: episodes to run, seeded ``seed, seed + 1, ...``.
+        seed: first reset seed.
+        max_steps: an episode still running after this many steps counts as a failure.
+
+    Raises:
+        ValueError: the guide succeeds in none of the episodes (it cannot guide).
+    """
+    if n_episodes < 1 or max_steps < 1:
+        raise ValueError(f"n_episodes and max_steps must be >= 1, got {n_episodes} and {max_steps}")
+    lengths = []
+    for episode in range(n_episodes):
+        obs, info = env.reset(seed=seed + episode)
+        for step in range(1, max_steps + 1):
+            action, _ = guide.predict(obs, deterministic=True)
+            obs, _reward, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                if info.get("is_success", False):
+                    lengths.append(step)
+                break
+    if not lengths:
+        raise ValueError(
+            f"the guide policy succeeded in none of {n_episodes} episodes (info['is_success'] at the end); "
+            "a guide must reach the goal: train it longer or pass guide_horizon explicitly"
+        )
+    return int(math.ceil(float(np.mean(lengths))))
+
+
+class GuidePolicyCurriculum(gym.Wrapper[Any, Any, Any, Any]):
+    """Roll a guide policy out for ``floor(h * L / K)`` steps at every reset, at a settable stage ``L``.
+
+    Args:
+        env: the env to wrap; it must not have a ``TimeLimit`` inside (put one outside).
+        guide: the guide policy (``predict``), e.g. a trained ``dgql_sb3.bc.BC``.
+        guide_horizon: ``h``; ``None`` measures it with :func:`measure_guide_horizon` on ``env``.
+        curriculum_stage: stage ``L`` in ``[0, K - 1]``; ``None`` starts at ``K - 1``.
+        num_stages: ``K``; ``None`` means ``h + 1``.
+        deterministic_guide: the guide takes its deterministic actions.
+        max_guide_attempts: attempts before falling back to no guide steps (see module doc).
+        horizon_episodes: episodes used to measure ``h`` when it is not given.
+
+    Example:
+        >>> import gymnasium as gym, numpy as np, dgql_envs
+        >>> from dgql_envs.guide import GuidePolicyCurriculum
+        >>> class Right:
+        ...     def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        ...         return np.int64(2), None
+        >>> env = GuidePolicyCurriculum(gym.make("DGQL/LineGrid-v0").unwrapped, Right())
+        >>> env.num_stages, env.curriculum_stage
+        (20, 19)
+        >>> _, info = env.reset(seed=0)
+        >>> info["replay_steps"]
+        18
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        guide: GuidePolicy,
+        guide_horizon: int | None = None,
+        curriculum_stage: int | None = None,
+        num_stages: int | None = None,
+        deterministic_guide: bool = True,
+        max_guide_attempts: int = 10,
+        horizon_episodes: int = 10,
+    ) -> None:
+        super().__init__(env)
+        if not callable(getattr(guide, "predict", None)):
+            raise TypeError(
+                f"guide must have an SB3-style predict(obs, deterministic=...), got {type(guide).__name__}"
+            )
+        if max_guide_attempts < 1:
+            raise ValueError(f"max_guide_attempts must be >= 1, got {max_guide_attempts}")
+        self.guide = guide
+        self.deterministic_guide = bool(deterministic_guide)
+        self.max_guide_attempts = int(max_guide_attempts)
+        if guide_horizon is None:
+            guide_horizon = measure_guide_horizon(env, guide, n_episodes=horizon_episodes)
+        if (
+            isinstance(guide_horizon, bool)
+            or not isinstance(guide_horizon, (int, np.integer))
+            or guide_horizon < 1
+        ):
+            raise ValueError(f"guide_horizon must be an integer >= 1, got {guide_horizon!r}")
+        self.guide_horizon = int(guide_horizon)
+        self.num_stages = self.guide_horizon + 1 if num_stages is None else num_stages
+        validate_stage(0, self.num_stages)
+        self._stage = validate_stage(
+            self.num_stages - 1 if curriculum_stage is None else curriculum_stage, self.num_stages
+        )
+        self.total_replay_steps = 0
+        self._rng, _ = seeding.np_random()
+        base = env.unwrapped
+        replay_step, observe = getattr(base, "replay_step", None), getattr(base, "observe", None)
+        self._replay_step = replay_step if replay_step is not None and observe is not None else None
+        self._observe = observe
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The inner env's spec (the guide, a live object, cannot be part of a rebuildable spec)."""
+        return self.env.spec
+
+    @property
+    def curriculum_stage(self) -> int:
+        """The current stage ``L`` (0 = true start, ``num_stages - 1`` = most guide steps)."""
+        return self._stage
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
+        self._stage = validate_stage(stage, self.num_stages)
+
+    def guide_steps(self, stage: int | None = None) -> int:
+        """``h_L``: guide steps at ``stage`` (default: the current one)."""
+        return replay_length(self.guide_horizon, self._stage if stage is None else stage, self.num_stages)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng, _ = seeding.np_random(seed)
+        episode_seed = int(self._rng.integers(2**31 - 1))
+        target = steps = self.guide_steps()
+        replay_steps = 0
+        ended = False
+        for attempt in range(1, self.max_guide_attempts + 1):  # noqa: B007  (read after the loop)
+            obs, info = self.env.reset(seed=episode_seed, options=options)
+            ended, taken = False, 0
+            for _ in range(steps):
+                action, _ = self.guide.predict(obs, deterministic=self.deterministic_guide)
+                ended, obs, info = self._guide_step(action)
+                taken += 1
+                if ended:
+                    break
+            replay_steps += taken
+            if not ended:
+                break
+            # Stop one step before where this attempt ended; same seed, so a deterministic guide retraces it.
+            steps = taken - 1
+        fallback = ended
+        if fallback:
+            obs, info = self.env.reset(seed=episode_seed, options=options)
+            steps = 0
+        self.total_replay_steps += replay_steps
+        info = dict(info)
+        info.update(
+            curriculum_stage=self._stage,
+            replay_steps=replay_steps,
+            guide_steps=steps,
+            guide_steps_target=target,
+            replay_attempts=attempt,
+            replay_fallback=fallback,
+        )
+        return obs, info
+
+    def _guide_step(self, action: Any) -> tuple[bool, Any, dict[str, Any]]:
+        if self._replay_step is not None:
+            assert self._observe is not None
+            terminated, truncated = self._replay_step(action)
+            obs, info = self._observe()
+            return bool(terminated or truncated), obs, info
+        obs, _reward, terminated, truncated, info = self.env.step(action)
+        return bool(terminated or truncated), obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        return self.env.step(action)
+
+
+def make_guide_env(
+    env_id: str,
+    guide: GuidePolicy | str | os.PathLike[str],
+    guide_algo: str = "dgql_sb3.bc:BC",
+    guide_horizon: int | None = None,
+    curriculum_stage: int | None = None,
+    num_stages: int | None = None,
+    deterministic_guide: bool = True,
+    max_episode_steps: int | None = None,
+    **env_kwargs: Any,
+) -> gym.Env[Any, Any]:
+    """Any registered id with the guide-policy curriculum; the id's ``TimeLimit`` moved outside.
+
+    Usable as a ``gym.register`` entry point (``"dgql_envs.guide:make_guide_env"`` with
+    ``kwargs={"env_id": ...}``), so that rl_zoo3 and ``make_eval_env_like`` can rebuild it by id.
+
+    Args:
+        env_id: the plain id (no demos), e.g. ``"DGQL/LineGrid-v0"``.
+        guide: a guide policy or the path of a saved model (loaded with :func:`load_guide`).
+        guide_algo: class of a saved guide, ``"module:Class"``.
+        guide_horizon: ``h``; ``None`` measures it.
+        curriculum_stage: initial stage; ``None``: ``K - 1``.
+        num_stages: ``K``; ``None``: ``h + 1``.
+        deterministic_guide: the guide takes its deterministic actions.
+        max_episode_steps: time limit of the learner's part; ``None``: the id's.
+        **env_kwargs: forwarded to ``gym.make(env_id, ...)``.
+    """
+    if isinstance(guide, (str, os.PathLike)):
+        guide = load_guide(guide, guide_algo)
+    spec = gym.spec(env_id)
+    limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
+    inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
+    env: gym.Env[Any, Any] = GuidePolicyCurriculum(
+        inner, guide, guide_horizon=guide_horizon, curriculum_stage=curriculum_stage, num_stages=num_stages,
+        deterministic_guide=deterministic_guide,
+    )  # fmt: skip
+    if limit is not None:
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)
+    return env

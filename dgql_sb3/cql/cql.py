@@ -1,0 +1,188 @@
+"""Conservative Q-learning (Kumar et al. 2020) on top of DQN (``Discrete``) and QT-Opt (``Box``)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule
+from stable_baselines3.dqn import DQN
+from stable_baselines3.dqn.policies import CnnPolicy as DQNCnnPolicy
+from stable_baselines3.dqn.policies import DQNPolicy
+from stable_baselines3.dqn.policies import MlpPolicy as DQNMlpPolicy
+from stable_baselines3.dqn.policies import MultiInputPolicy as DQNMultiInputPolicy
+from torch.nn import functional as F
+
+from dgql_envs.wrappers import DemoSource
+from dgql_sb3.buffers import DemoLearnerMixin
+from dgql_sb3.qtopt import QTOpt, QTOptPolicy
+
+
+def _check_alpha(cql_alpha: float) -> None:
+    if cql_alpha < 0:
+        raise ValueError(f"cql_alpha must be >= 0 (0 is plain Q-learning), got {cql_alpha}")
+
+
+class CQLDQN(DemoLearnerMixin, DQN):
+    """DQN plus the CQL(H) penalty ``alpha E_s[logsumexp_a Q(s, a) - Q(s, a_data)]``; demos and online data.
+
+    Paper: https://arxiv.org/abs/2006.04779 (eq. 4). The penalty lowers the Q-values of actions
+    that the data does not take relative to those it does. Demos (``demos=...``) are replayed
+    into the replay buffer before learning (or, with
+    :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`, into its demo part); :meth:`pretrain` trains
+    offline on them first. All other arguments are DQN's.
+
+    Args:
+        policy: DQN policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
+        env: the env (or its id); ``Discrete`` actions.
+        demos: demo set (or path) added to the replay buffer; ``None``: none.
+        cql_alpha: weight of the conservative penalty (0 is plain DQN).
+        demo_env_id: env to replay the demos in (``None``: the set's id).
+        demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        **others: see :class:`stable_baselines3.DQN`.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": DQNMlpPolicy,
+        "CnnPolicy": DQNCnnPolicy,
+        "MultiInputPolicy": DQNMultiInputPolicy,
+    }
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy],
+        env: GymEnv | str,
+        demos: DemoSource | None = None,
+        cql_alpha: float = 1.0,
+        demo_env_id: str | None = None,
+        demo_env_kwargs: dict[str, Any] | None = None,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 4,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        target_update_interval: int = 10000,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        max_grad_norm: float = 10,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_alpha(cql_alpha)
+        self.demos = demos
+        self.cql_alpha = float(cql_alpha)
+        self.demo_env_id = demo_env_id
+        self.demo_env_kwargs = demo_env_kwargs
+        super().__init__(
+            policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
+            gradient_steps, replay_buffer_class, replay_buffer_kwargs, optimize_memory_usage, n_steps,
+            target_update_interval, exploration_fraction, exploration_initial_eps, exploration_final_eps,
+            max_grad_norm, stats_window_size, tensorboard_log, policy_kwargs, verbose, seed, device,
+            _init_setup_model,
+        )  # fmt: skip
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._demos_added = False
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        losses, td_losses, penalties = [], [], []
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            discounts = data.discounts if data.discounts is not None else self.gamma
+            with th.no_grad():
+                next_q = self.q_net_target(data.next_observations).max(dim=1).values.reshape(-1, 1)
+                target_q = data.rewards + (1 - data.dones) * discounts * next_q
+            all_q = self.q_net(data.observations)
+            current_q = th.gather(all_q, dim=1, index=data.actions.long())
+            td_loss = F.smooth_l1_loss(current_q, target_q)
+            # CQL(H): soft maximum over all actions pushed down, the data action pushed up.
+            penalty = (th.logsumexp(all_q, dim=1) - current_q.squeeze(1)).mean()
+            loss = td_loss + self.cql_alpha * penalty
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            losses.append(loss.item())
+            td_losses.append(td_loss.item())
+            penalties.append(penalty.item())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", float(np.mean(losses)))
+        self.logger.record("train/td_loss", float(np.mean(td_losses)))
+        self.logger.record("train/cql_penalty", float(np.mean(penalties)))
+
+
+class CQLQTOpt(DemoLearnerMixin, QTOpt):
+    """QT-Opt with the CQL(H) penalty for ``Box`` actions, on demos plus online data.
+
+    The logsumexp over actions is estimated with ``cql_samples`` uniform actions per state
+    (CQL paper, appendix F, without the policy samples: QT-Opt has no actor), per head:
+    ``alpha * E_s[logsumexp_i Q(s, a_i) - log N - Q(s, a_data)]``. The constant log-volume of the
+    action box is left out (it does not change the gradient). The sampled actions reuse the
+    state features computed for the TD loss. All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
+
+    Args:
+        policy: QT-Opt policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
+        env: the env (or its id); ``Box`` actions.
+        demos: demo set (or path) added to the replay buffer; ``None``: none.
+        cql_alpha: weight of the conservative penalty (0 is plain QT-Opt).
+        cql_samples: uniform actions per state for the logsumexp.
+        demo_env_id: env to replay the demos in (``None``: the set's id).
+        demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        **others: see :class:`dgql_sb3.qtopt.QTOpt`.
+    """
+
+    def __init__(
+        self,
+        policy: str | type[QTOptPolicy],
+        env: GymEnv | str,
+        demos: DemoSource | None = None,
+        cql_alpha: float = 1.0,
+        cql_samples: int = 10,
+        demo_env_id: str | None = None,
+        demo_env_kwargs: dict[str, Any] | None = None,
+        **qtopt_kwargs: Any,
+    ) -> None:
+        _check_alpha(cql_alpha)
+        if cql_samples < 1:
+            raise ValueError(f"cql_samples must be >= 1, got {cql_samples}")
+        self.demos = demos
+        self.cql_alpha = float(cql_alpha)
+        self.cql_samples = int(cql_samples)
+        self.demo_env_id = demo_env_id
+        self.demo_env_kwargs = demo_env_kwargs
+        super().__init__(policy, env, **qtopt_kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._demos_added = False
+
+    def extra_loss(
+        self, data: ReplayBufferSamples, features: th.Tensor, current_q: th.Tensor
+    ) -> tuple[th.Tensor, dict[str, float]]:
+        batch = features.shape[0]
+        sampled = th.rand((batch, self.cql_samples, self.q_net.action_dim), device=features.device) * 2 - 1
+        sampled_q = self.q_net.q_from_parts(self.q_net.state_parts(features), sampled)  # (n_critics, B, N)
+        soft_max = th.logsumexp(sampled_q, dim=2) - math.log(self.cql_samples)
+        penalty = (soft_max - current_q).mean(dim=1).sum()
+        return self.cql_alpha * penalty, {"cql_penalty": penalty.item()}

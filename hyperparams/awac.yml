@@ -1,0 +1,62 @@
+# AWAC (dgql_sb3.awac.AWAC): offline pre-training on the demos (offline_steps), then online
+# fine-tuning on demos plus new data. python -m dgql_sb3.zoo train --algo awac --env <id>
+
+DGQL/LineGrid-v0: &grid
+  n_timesteps: 20000
+  policy: MlpPolicy
+  demos: demos/linegrid.npz
+  offline_steps: 1000
+  awac_lambda: 1.0
+  learning_rate: 0.0003
+  buffer_size: 50000
+  batch_size: 64
+  gamma: 0.99
+  policy_kwargs: "dict(net_arch=[64])"
+
+DGQL/RoomsGrid-v0:
+  <<: *grid
+  n_timesteps: 50000
+  demos: demos/roomsgrid.npz
+
+DGQL/MazeGrid-v0:
+  <<: *grid
+  n_timesteps: 80000
+  demos: demos/mazegrid.npz
+
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: MlpPolicy
+  learning_rate: 0.001
+  buffer_size: 200000
+  learning_starts: 200
+  batch_size: 64
+  gamma: 0.98
+  tau: 0.01
+  policy_kwargs: "dict(net_arch=[64, 64])"
+
+DGQL/BinGrasp-v0:
+  n_timesteps: 200000
+  policy: CnnPolicy
+  demos: demos/bingrasp_100.npz
+  offline_steps: 5000
+  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
+  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  learning_rate: 0.0003
+  buffer_size: 50000
+  batch_size: 64
+  gamma: 0.9
+  policy_kwargs: "dict(net_arch=[256])"
+
+DGQL/BinGraspState-v0:
+  n_timesteps: 200000
+  policy: MlpPolicy
+  demos: demos/bingrasp_100.npz
+  demo_env_id: DGQL/BinGraspState-v0
+  offline_steps: 5000
+  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
+  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  learning_rate: 0.0003
+  buffer_size: 200000
+  batch_size: 256
+  gamma: 0.9
+  policy_kwargs: "dict(net_arch=[256, 256])"

@@ -1,0 +1,40 @@
+# Behaviour cloning (dgql_sb3.bc.BC): python -m dgql_sb3.zoo train --algo bc --env <id>
+# Demo paths are relative to the repository root (run the zoo from there).
+# Each env step (a rollout of the clone, for the logs and EvalCallback) is followed by
+# gradient_steps supervised updates on the demos; the env's own data is not learned from.
+
+DGQL/LineGrid-v0: &grid
+  n_timesteps: 500
+  policy: MlpPolicy
+  demos: demos/linegrid.npz
+  learning_rate: 0.001
+  batch_size: 32
+  gradient_steps: 2
+  policy_kwargs: "dict(net_arch=[64])"
+
+DGQL/RoomsGrid-v0:
+  <<: *grid
+  demos: demos/roomsgrid.npz
+
+DGQL/MazeGrid-v0:
+  <<: *grid
+  demos: demos/mazegrid.npz
+
+DGQL/BinGrasp-v0:
+  n_timesteps: 5000
+  policy: CnnPolicy
+  demos: demos/bingrasp_100.npz
+  learning_rate: 0.0003
+  batch_size: 64
+  gradient_steps: 4
+  policy_kwargs: "dict(net_arch=[256])"
+
+DGQL/BinGraspState-v0:
+  n_timesteps: 5000
+  policy: MlpPolicy
+  demos: demos/bingrasp_100.npz
+  demo_env_id: DGQL/BinGraspState-v0
+  learning_rate: 0.0003
+  batch_size: 256
+  gradient_steps: 4
+  policy_kwargs: "dict(net_arch=[256, 256])"

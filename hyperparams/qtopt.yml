@@ -1,0 +1,78 @@
+# QT-Opt (dgql_sb3.qtopt.QTOpt): python -m dgql_sb3.zoo train --algo qtopt --env <id>
+# CEM settings are the paper's (64 samples, 6 elites, 2 iterations) unless noted.
+# DGQL = QT-Opt on a ...Replay-v0 id (noisy partial demo replay) driven by CurriculumCallback.
+
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: MlpPolicy
+  learning_rate: 0.001
+  buffer_size: 200000
+  learning_starts: 200
+  batch_size: 64
+  gamma: 0.98
+  tau: 0.01
+  exploration_fraction: 0.1
+  exploration_initial_eps: 0.2
+  exploration_final_eps: 0.0
+  policy_kwargs: "dict(net_arch=[64, 64])"
+
+MountainCarContinuous-v0:
+  n_timesteps: 50000
+  policy: MlpPolicy
+  learning_rate: 0.001
+  buffer_size: 50000
+  learning_starts: 1000
+  batch_size: 64
+  gamma: 0.99
+  exploration_fraction: 0.5
+  exploration_initial_eps: 1.0
+  exploration_final_eps: 0.1
+  policy_kwargs: "dict(net_arch=[64, 64])"
+
+# Plain QT-Opt on the grasping task (paper Figure 2a, "Qt-Opt").
+DGQL/BinGrasp-v0: &bingrasp-image
+  n_timesteps: 200000
+  policy: CnnPolicy
+  learning_rate: 0.0001
+  buffer_size: 50000
+  learning_starts: 1000
+  batch_size: 64
+  gamma: 0.9
+  tau: 0.005
+  train_freq: 1
+  gradient_steps: 1
+  exploration_fraction: 0.2
+  exploration_initial_eps: 0.5
+  exploration_final_eps: 0.1
+  policy_kwargs: "dict(net_arch=[256])"
+
+DGQL/BinGraspState-v0: &bingrasp-state
+  n_timesteps: 200000
+  policy: MlpPolicy
+  learning_rate: 0.0003
+  buffer_size: 200000
+  learning_starts: 1000
+  batch_size: 256
+  gamma: 0.9
+  tau: 0.005
+  exploration_fraction: 0.2
+  exploration_initial_eps: 0.5
+  exploration_final_eps: 0.1
+  policy_kwargs: "dict(net_arch=[256, 256])"
+
+# DGQL: QT-Opt + the noisy-replay curriculum (shipped demos loaded by the Replay id).
+DGQL/BinGraspReplay-v0:
+  <<: *bingrasp-image
+  callback:
+    - dgql_sb3.callbacks.CurriculumCallback:
+        threshold: 0.8
+        eval_freq: 5000
+        n_eval_episodes: 10
+
+DGQL/BinGraspStateReplay-v0:
+  <<: *bingrasp-state
+  callback:
+    - dgql_sb3.callbacks.CurriculumCallback:
+        threshold: 0.8
+        eval_freq: 5000
+        n_eval_episodes: 10

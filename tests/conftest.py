@@ -1,0 +1,18 @@
+"""Shared fixtures."""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def line_demos(tmp_path):
+    """A shortest-path demo set for a short line grid (length 6, 5 actions), saved to a file."""
+    from dgql_envs.make_demos import gridworld_demo_set
+
+    return gridworld_demo_set("DGQL/LineGrid-v0", env_kwargs={"length": 6}).save(tmp_path / "line6.npz")

@@ -1,0 +1,96 @@
+"""Behaviour cloning: reproduces demo actions, solves a gridworld from its demo, saves/loads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dgql_envs  # noqa: F401
+from dgql_sb3.bc import BC
+from dgql_sb3.buffers import demo_transitions
+from tests.point_reach import ENV_ID, assert_same_predictions, bingrasp_ids, controller_demos, mean_return
+
+MAZE_DEMOS = "demos/mazegrid.npz"
+
+
+@pytest.fixture(scope="module")
+def maze_bc() -> BC:
+    model = BC(
+        "MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, seed=0, policy_kwargs=dict(net_arch=[32])
+    )
+    return model.pretrain(300)
+
+
+def test_reproduces_the_demo_actions(maze_bc: BC) -> None:
+    transitions = demo_transitions(MAZE_DEMOS)
+    predicted, _ = maze_bc.predict(transitions.observations, deterministic=True)
+    np.testing.assert_array_equal(predicted, transitions.actions)
+
+
+def test_solves_the_maze_from_its_start(maze_bc: BC) -> None:
+    env = gym.make("DGQL/MazeGrid-v0")
+    obs, info = env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        action, _ = maze_bc.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps, done = steps + 1, terminated or truncated
+    assert terminated and info["is_success"]
+    assert steps == len(demo_transitions(MAZE_DEMOS))
+
+
+def test_continuous_bc_matches_an_optimal_controller() -> None:
+    demos = controller_demos(gain=4.0, num_demos=20)
+    model = BC("MlpPolicy", gym.make(ENV_ID), demos=demos, seed=0, policy_kwargs=dict(net_arch=[32, 32]))
+    model.pretrain(1000)
+    transitions = demo_transitions(demos)
+    predicted, _ = model.predict(transitions.observations, deterministic=True)
+    assert np.mean(np.abs(predicted - transitions.actions)) < 0.1
+    assert mean_return(model) > -1.0  # the demonstrator scores -0.61, holding still -6.7
+
+
+def test_learn_steps_the_env_without_learning_from_it() -> None:
+    model = BC(
+        "MlpPolicy",
+        gym.make("DGQL/LineGrid-v0"),
+        demos="demos/linegrid.npz",
+        seed=0,
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    model.learn(300)
+    assert model.num_timesteps == 300
+    assert model.replay_buffer.size() == model.num_demo_transitions == 19  # only the demo
+    assert "train/accuracy" in model.logger.name_to_value
+
+
+def test_save_load_predicts_identically(tmp_path: Path, maze_bc: BC) -> None:
+    maze_bc.save(tmp_path / "bc")
+    loaded = BC.load(tmp_path / "bc")
+    assert_same_predictions(maze_bc, loaded, np.arange(maze_bc.observation_space.n))
+
+
+def test_needs_demos() -> None:
+    with pytest.raises(ValueError, match="demos"):
+        BC("MlpPolicy", gym.make("DGQL/LineGrid-v0")).pretrain(10)
+
+
+def test_bingrasp_smoke() -> None:
+    for env_id in bingrasp_ids():
+        demos = Path(dgql_envs.DEMOS_DIR / "bingrasp_100.npz")
+        if not demos.is_file():
+            pytest.skip("demos/bingrasp_100.npz is not shipped yet")
+        policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"
+        model = BC(
+            policy,
+            env_id,
+            demos=demos,
+            demo_env_id=env_id,
+            seed=0,
+            batch_size=16,
+            policy_kwargs=dict(net_arch=[32]),
+        )
+        model.learn(200)
+        assert model.num_timesteps == 200

@@ -1,0 +1,128 @@
+"""The SB3 callbacks on real short DQN runs."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+import dgql_envs
+from dgql_envs import EnvMaker
+from dgql_envs.wrappers import SuccessFromReturn
+from dgql_sb3 import CurriculumCallback, QErrorCallback, SuccessEvalCallback, q_error, q_values
+
+FAST_DQN = dict(
+    learning_rate=1e-3, learning_starts=50, batch_size=32, train_freq=1, target_update_interval=1, tau=0.05,
+    exploration_fraction=0.3, exploration_final_eps=0.1, policy_kwargs=dict(net_arch=[32]),
+)
+
+
+def _line6(line_demos, **kwargs):
+    return gym.make("DGQL/LineGrid-v0", length=6, max_episode_steps=12, demos=line_demos, **kwargs)
+
+
+def test_curriculum_callback_walks_the_stage_back_on_a_real_run(line_demos, tmp_path):
+    env = _line6(line_demos, replay_noise=0.1)
+    model = DQN("MlpPolicy", env, seed=0, **FAST_DQN)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = CurriculumCallback(threshold=0.8, eval_freq=100, n_eval_episodes=5)
+    model.learn(3000, callback=callback)
+    stages = [record.stage for record in callback.history]
+    assert stages[0] <= 5 and stages[-1] == 0, f"the curriculum should reach stage 0, got {stages}"
+    assert np.all(np.diff(stages) <= 0) and np.all(np.diff(stages) >= -1), "one stage back at most per evaluation"
+    for before, after in zip(callback.history, callback.history[1:]):
+        if after.stage < before.stage:
+            assert after.success >= 0.8 and after.evaluated_stage == before.stage
+    assert env.get_wrapper_attr("curriculum_stage") == 0 == model.dgql_curriculum_stage
+    assert callback.replay_steps() == env.get_wrapper_attr("total_replay_steps") > 0
+    log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"curriculum/stage", "curriculum/success", "curriculum/replay_steps", "curriculum/eval_steps"} <= set(log)
+
+
+def test_stage_survives_save_and_resume(line_demos, tmp_path):
+    env = _line6(line_demos)
+    model = DQN("MlpPolicy", env, seed=1, **FAST_DQN)
+    callback = CurriculumCallback(threshold=0.01, eval_freq=50, n_eval_episodes=1)
+    model.learn(150, callback=callback)  # threshold near 0: a stage back at most every evaluation
+    reached = callback.stage
+    assert reached < 5
+    model.save(tmp_path / "model.zip")
+    fresh_env = _line6(line_demos)
+    assert fresh_env.get_wrapper_attr("curriculum_stage") == 5
+    loaded = DQN.load(tmp_path / "model.zip", env=fresh_env)
+    assert loaded.dgql_curriculum_stage == reached
+    resumed = CurriculumCallback(threshold=1.0, eval_freq=10_000, n_eval_episodes=1)
+    loaded.learn(10, callback=resumed, reset_num_timesteps=False)
+    assert fresh_env.get_wrapper_attr("curriculum_stage") == reached == resumed.stage
+
+
+def test_stage_is_set_on_every_subprocess_env_and_the_eval_env():
+    vec = make_vec_env(
+        EnvMaker("DGQL/LineGridReplay-v0"), n_envs=2, vec_env_cls=SubprocVecEnv,
+        vec_env_kwargs={"start_method": "forkserver"},
+    )
+    try:
+        model = DQN("MlpPolicy", vec, seed=0, **FAST_DQN)
+        callback = CurriculumCallback(threshold=0.01, eval_freq=20, n_eval_episodes=1)
+        model.learn(200, callback=callback)
+        assert callback.stage < 19
+        assert vec.get_attr("curriculum_stage") == [callback.stage] * 2
+        assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
+    finally:
+        vec.close()
+
+
+def test_curriculum_callback_rejects_envs_without_demos_and_bad_arguments():
+    model = DQN("MlpPolicy", gym.make("DGQL/LineGrid-v0"), **FAST_DQN)
+    with pytest.raises(ValueError, match="demos="):
+        model.learn(10, callback=CurriculumCallback())
+    with pytest.raises(ValueError, match="threshold"):
+        CurriculumCallback(threshold=0)
+    with pytest.raises(ValueError, match="eval_freq"):
+        CurriculumCallback(eval_freq=0)
+
+
+def test_eval_env_cannot_be_rebuilt_from_a_replay_env_made_outside_gym_make():
+    from tests.test_envs import _frozen_lake_demos
+
+    def make():
+        env = dgql_envs.make_replay_env("FrozenLake-v1", _frozen_lake_demos(), is_slippery=False)
+        return SuccessFromReturn(env, min_return=1.0)
+
+    model = DQN("MlpPolicy", make(), **FAST_DQN)
+    with pytest.raises(ValueError, match="pass eval_env"):
+        model.learn(10, callback=CurriculumCallback())
+    callback = CurriculumCallback(eval_env=make(), eval_freq=10, n_eval_episodes=1)
+    model.learn(20, callback=callback)
+    assert len(callback.history) == 2
+
+
+def test_q_error_callback_matches_a_direct_computation_and_falls_with_learning():
+    env = gym.make("DGQL/LineGridReplay-v0", replay_noise=0.1)
+    model = DQN("MlpPolicy", env, seed=0, gamma=0.9, **FAST_DQN)
+    callback = QErrorCallback(eval_freq=500)
+    model.learn(2000, callback=[callback, CurriculumCallback(eval_freq=100, n_eval_episodes=5)])
+    base = env.unwrapped
+    states = base.non_terminal_states()
+    expected = q_error(q_values(model, states), base.optimal_q(0.9)[states])
+    assert callback.measure() == pytest.approx(expected)
+    assert callback.history[-1][1] < callback.history[0][1]
+    with pytest.raises(ValueError, match="shape"):
+        q_error(np.zeros((3, 4)), np.zeros((4, 4)))
+
+
+def test_q_error_callback_needs_exact_values():
+    model = DQN("MlpPolicy", gym.make("FrozenLake-v1"), **FAST_DQN)
+    with pytest.raises(ValueError, match="optimal_q"):
+        model.learn(10, callback=QErrorCallback())
+
+
+def test_success_eval_callback_reads_is_success(line_demos):
+    model = DQN("MlpPolicy", _line6(line_demos), seed=0, **FAST_DQN)
+    callback = SuccessEvalCallback(gym.make("DGQL/LineGrid-v0", length=6, max_episode_steps=12), eval_freq=100,
+                                   n_eval_episodes=2)
+    model.learn(300, callback=callback)
+    assert [t for t, _ in callback.history] == [100, 200, 300]
+    assert all(s in (0.0, 0.5, 1.0) for _, s in callback.history)

@@ -1,0 +1,201 @@
+"""The demo file format: round trip, atomic writes, and a clear error for each kind of bad input."""
+
+import json
+import os
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dgql_envs
+from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
+
+
+def _demo(length=3, state=True, observations=False, actions=None):
+    actions = np.arange(length) % 4 if actions is None else actions
+    return Demo(
+        actions=np.asarray(actions, dtype=np.int64),
+        rewards=np.zeros(len(actions)),
+        success=False,
+        reset_seed=5,
+        initial_state=np.array([1.0]) if state else None,
+        observations=np.arange(len(actions) + 1) if observations else None,
+    )
+
+
+def _set(*demos, env_id="DGQL/LineGrid-v0", env_kwargs=None):
+    return DemoSet(env_id, env_kwargs or {"length": 20}, tuple(demos) or (_demo(),), dgql_envs.__version__)
+
+
+def test_round_trip_keeps_everything(tmp_path):
+    original = _set(_demo(3, observations=True), _demo(5, observations=True))
+    path = original.save(tmp_path / "set.npz")
+    loaded = load_demos(path)
+    assert loaded.env_id == original.env_id and dict(loaded.env_kwargs) == {"length": 20}
+    assert loaded.package_version == dgql_envs.__version__
+    assert len(loaded) == 2 and list(loaded.lengths) == [3, 5]
+    for a, b in zip(original, loaded):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.initial_state, b.initial_state)
+        np.testing.assert_array_equal(a.observations, b.observations)
+        assert a.success == b.success and a.reset_seed == b.reset_seed
+
+
+def test_shipped_gridworld_demos_load_and_are_shortest_paths():
+    for env_id, (_cls, _limit, demo_file) in dgql_envs.GRIDWORLDS.items():
+        demos = load_demos(dgql_envs.shipped_demos(demo_file))
+        assert demos.env_id == env_id and len(demos) == 1 and demos.success_rate == 1.0
+        env = gym.make(env_id)
+        assert len(demos[0]) == len(env.unwrapped.shortest_path_actions())
+        demos.check_compatible(env_id, env.action_space)
+
+
+def test_save_is_atomic_and_leaves_no_temporary_file(tmp_path):
+    path = tmp_path / "set.npz"
+    _set(_demo(3)).save(path)
+    before = path.read_bytes()
+
+    class Boom(Exception):
+        pass
+
+    original_savez = np.savez_compressed
+
+    def exploding_savez(handle, **arrays):
+        handle.write(b"partial garbage")
+        raise Boom
+
+    np.savez_compressed = exploding_savez
+    try:
+        with pytest.raises(Boom):
+            _set(_demo(7)).save(path)
+    finally:
+        np.savez_compressed = original_savez
+    assert path.read_bytes() == before, "a failed save must leave the old file untouched"
+    assert sorted(os.listdir(tmp_path)) == ["set.npz"], "no temporary file may be left behind"
+
+
+def test_save_rejects_other_suffix(tmp_path):
+    with pytest.raises(ValueError, match=".npz"):
+        save_demos(_set(), tmp_path / "set.pkl")
+
+
+def test_missing_file_raises_file_not_found_with_hint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="make_demos"):
+        load_demos(tmp_path / "nope.npz")
+
+
+def test_corrupt_file_raises_format_error(tmp_path):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(b"this is not a zip file at all")
+    with pytest.raises(DemoFormatError, match="not a readable"):
+        load_demos(path)
+
+
+def test_truncated_file_raises_format_error(tmp_path):
+    path = _set(_demo(50)).save(tmp_path / "set.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DemoFormatError):
+        load_demos(path)
+
+
+def test_npz_that_is_not_a_demo_set_is_rejected(tmp_path):
+    path = tmp_path / "other.npz"
+    np.savez(path, x=np.zeros(3))
+    with pytest.raises(DemoFormatError, match="lacks arrays"):
+        load_demos(path)
+
+
+def _rewrite(path, **changes):
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays.update(changes)
+    np.savez(path, **arrays)
+
+
+def test_newer_format_version_is_rejected(tmp_path):
+    path = _set().save(tmp_path / "set.npz")
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+    meta["format_version"] = 99
+    _rewrite(path, meta=np.array(json.dumps(meta)))
+    with pytest.raises(DemoFormatError, match="format_version 99"):
+        load_demos(path)
+
+
+def test_inconsistent_lengths_are_rejected(tmp_path):
+    path = _set(_demo(3)).save(tmp_path / "set.npz")
+    _rewrite(path, lengths=np.array([4]))
+    with pytest.raises(DemoFormatError, match=r"expected \(4,\)"):
+        load_demos(path)
+
+
+def test_nan_actions_are_rejected(tmp_path):
+    box = Demo(np.array([[0.1, np.nan]]), np.zeros(1), True, 0)
+    path = tmp_path / "set.npz"
+    _set(box, env_id="X-v0").save(path)
+    with pytest.raises(DemoFormatError, match="NaN"):
+        load_demos(path)
+
+
+def test_empty_set_is_rejected_in_memory_and_on_disk(tmp_path):
+    with pytest.raises(DemoFormatError, match="empty"):
+        DemoSet("DGQL/LineGrid-v0", {}, (), "0")
+    path = _set().save(tmp_path / "set.npz")
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+    meta["num_demos"] = 0
+    _rewrite(path, meta=np.array(json.dumps(meta)), lengths=np.zeros(0, dtype=np.int64),
+             reset_seeds=np.zeros(0, dtype=np.int64), successes=np.zeros(0, bool),
+             actions=np.zeros(0, dtype=np.int64), rewards=np.zeros(0), initial_states=np.zeros((0, 1)))
+    with pytest.raises(DemoFormatError, match="empty"):
+        load_demos(path)
+
+
+def test_demo_without_actions_or_with_mismatched_rewards_is_rejected():
+    with pytest.raises(DemoFormatError, match="at least one action"):
+        Demo(np.zeros(0, dtype=np.int64), np.zeros(0), False, 0)
+    with pytest.raises(DemoFormatError, match="rewards"):
+        Demo(np.zeros(3, dtype=np.int64), np.zeros(2), False, 0)
+
+
+def test_mixed_initial_states_are_rejected():
+    with pytest.raises(DemoFormatError, match="initial_state"):
+        _set(_demo(state=True), _demo(state=False))
+
+
+def test_demos_from_another_env_id_are_rejected_by_the_env(line_demos):
+    demos = load_demos(line_demos)
+    with pytest.raises(DemoMismatchError, match="recorded on 'DGQL/LineGrid-v0' but the env is 'DGQL/MazeGrid-v0'"):
+        gym.make("DGQL/MazeGrid-v0", demos=demos)
+
+
+def test_demos_recorded_with_other_kwargs_are_rejected(line_demos):
+    with pytest.raises(DemoMismatchError, match="length=6 but the env has length=20"):
+        gym.make("DGQL/LineGrid-v0", demos=line_demos)
+    gym.make("DGQL/LineGrid-v0", demos=line_demos, length=6)  # the right world is accepted
+
+
+def test_wrong_action_dtype_shape_and_range_are_rejected():
+    space = gym.spaces.Discrete(4)
+    with pytest.raises(DemoMismatchError, match="integer actions"):
+        _set(Demo(np.zeros(3, dtype=np.float32), np.zeros(3), True, 0)).check_compatible(None, space)
+    with pytest.raises(DemoMismatchError, match="range"):
+        _set(_demo(actions=[0, 7])).check_compatible(None, space)
+    box = gym.spaces.Box(-1, 1, shape=(2,))
+    with pytest.raises(DemoMismatchError, match="shape"):
+        _set(Demo(np.zeros((3, 3), np.float32), np.zeros(3), True, 0)).check_compatible(None, box)
+    with pytest.raises(DemoMismatchError, match="float actions"):
+        _set(Demo(np.zeros((3, 2), np.int64), np.zeros(3), True, 0)).check_compatible(None, box)
+    with pytest.raises(DemoMismatchError, match="bounds"):
+        _set(Demo(np.full((3, 2), 2.0), np.zeros(3), True, 0)).check_compatible(None, box)
+
+
+def test_a_zip_without_meta_json_is_rejected(tmp_path):
+    path = _set().save(tmp_path / "set.npz")
+    _rewrite(path, meta=np.array("{not json"))
+    with pytest.raises(DemoFormatError, match="JSON"):
+        load_demos(path)
+    assert zipfile.is_zipfile(path)

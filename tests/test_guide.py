@@ -1,0 +1,96 @@
+"""The guide-policy curriculum: stage interface, guide horizon, retries, TimeLimit, the lead's callback."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+
+import dgql_envs  # noqa: F401
+from dgql_envs.guide import GuidePolicyCurriculum, make_guide_env, measure_guide_horizon
+from dgql_sb3.bc import BC
+from dgql_sb3.callbacks import CurriculumCallback
+
+
+class Right:
+    """The optimal line-grid policy (always right), as a guide."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return np.int64(2), None
+
+
+def _line() -> gym.Env:
+    return gym.make("DGQL/LineGrid-v0").unwrapped  # no TimeLimit inside the wrapper
+
+
+def test_stage_interface_matches_demo_replay() -> None:
+    env = GuidePolicyCurriculum(_line(), Right())
+    assert env.guide_horizon == 19 and env.num_stages == 20 and env.curriculum_stage == 19
+    obs, info = env.reset(seed=0)
+    assert info["curriculum_stage"] == 19 and info["replay_steps"] == 18 and not info["replay_fallback"]
+    assert obs == 23 + 18 and env.total_replay_steps == 18
+    env.set_curriculum_stage(10)
+    _, info = env.reset()
+    assert info["replay_steps"] == 9 and env.total_replay_steps == 27
+    for bad in (-1, 20):
+        with pytest.raises(ValueError, match="out of range"):
+            env.set_curriculum_stage(bad)
+
+
+def test_horizon_is_measured_from_a_trained_bc_guide() -> None:
+    bc = BC(
+        "MlpPolicy",
+        gym.make("DGQL/MazeGrid-v0"),
+        demos="demos/mazegrid.npz",
+        seed=0,
+        policy_kwargs=dict(net_arch=[32]),
+    )
+    bc.pretrain(300)
+    maze = gym.make("DGQL/MazeGrid-v0").unwrapped
+    assert measure_guide_horizon(maze, bc, n_episodes=2) == 26
+    env = GuidePolicyCurriculum(maze, bc, num_stages=5, curriculum_stage=4)
+    _, info = env.reset(seed=0)
+    assert info["replay_steps"] == 20  # floor(26 * 4 / 5)
+
+
+def test_guide_that_would_end_the_episode_stops_one_step_before() -> None:
+    env = GuidePolicyCurriculum(_line(), Right(), guide_horizon=30, num_stages=2, curriculum_stage=1)
+    obs, info = env.reset(seed=0)  # 15 guide steps wanted, the goal is 19 away: fine
+    assert info["guide_steps"] == 15
+    env = GuidePolicyCurriculum(_line(), Right(), guide_horizon=40, num_stages=2, curriculum_stage=1)
+    obs, info = env.reset(seed=0)  # 20 wanted: the 19th reaches the goal, so 18 are kept
+    assert info["guide_steps"] == 18 and info["replay_attempts"] == 2 and obs == 23 + 18
+    assert info["replay_steps"] == 19 + 18
+
+
+def test_guide_steps_do_not_count_against_the_time_limit() -> None:
+    env = make_guide_env("DGQL/LineGrid-v0", Right(), max_episode_steps=3)
+    env.reset(seed=0)
+    _, reward, terminated, truncated, info = env.step(2)
+    assert terminated and reward == 1.0 and info["is_success"]
+
+
+def test_horizon_of_a_guide_that_never_succeeds_is_an_error() -> None:
+    class Left(Right):
+        def predict(self, obs, state=None, episode_start=None, deterministic=False):
+            return np.int64(0), None
+
+    with pytest.raises(ValueError, match="succeeded in none"):
+        measure_guide_horizon(_line(), Left(), n_episodes=2, max_steps=50)
+
+
+def test_the_curriculum_callback_drives_the_guide_env() -> None:
+    def make() -> gym.Env:
+        return make_guide_env("DGQL/LineGrid-v0", Right())
+
+    model = DQN(
+        "MlpPolicy", make(), seed=0, learning_starts=50, exploration_fraction=0.2, learning_rate=1e-3,
+        target_update_interval=50, train_freq=1, policy_kwargs=dict(net_arch=[32]),
+    )  # fmt: skip
+    callback = CurriculumCallback(threshold=0.8, eval_freq=100, n_eval_episodes=3, eval_env=make())
+    model.learn(1500, callback=callback)
+    assert callback.history, "the callback evaluated"
+    assert callback.stage < 19, "success one step from the goal moved the curriculum back"
+    assert model.get_env().get_attr("curriculum_stage") == [callback.stage]
+    assert callback.replay_steps() > 0

@@ -1,0 +1,112 @@
+"""QT-Opt: learns a small continuous task, saves/loads, handles images with features computed once."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+import dgql_envs  # noqa: F401
+from dgql_sb3.qtopt import QTOpt
+from tests.point_reach import ENV_ID, IMAGE_ENV_ID, assert_same_predictions, bingrasp_ids, mean_return
+
+TINY = dict(net_arch=[32, 32])
+
+
+def _point_qtopt(seed: int = 0, **kwargs) -> QTOpt:
+    return QTOpt(
+        "MlpPolicy", gym.make(ENV_ID), seed=seed, learning_starts=100, batch_size=32, policy_kwargs=TINY,
+        gamma=0.9, tau=0.05, exploration_initial_eps=0.3, exploration_final_eps=0.1, **kwargs,
+    )  # fmt: skip
+
+
+def test_learns_point_reach_within_a_small_budget() -> None:
+    th.set_num_threads(1)
+    model = _point_qtopt(seed=0)
+    untrained = mean_return(model)
+    model.learn(800)
+    trained = mean_return(model)
+    # Holding still scores -6.7, the optimal controller -0.61.
+    assert trained > -1.5, f"QT-Opt reached only {trained:.2f} after 800 steps (untrained {untrained:.2f})"
+    assert trained > untrained + 1.0
+
+
+def test_td_target_uses_clipped_double_q_at_the_cem_argmax() -> None:
+    model = _point_qtopt(seed=1)
+    model.learn(150)
+    data = model.replay_buffer.sample(16)
+    target = model.td_target(data)
+    with th.no_grad():
+        features = model.q_net_target.features(data.next_observations)
+        grid = th.linspace(-1, 1, 401)[None, :, None].expand(16, -1, -1)
+        parts = model.q_net_target.state_parts(features)
+        best = model.q_net_target.q_from_parts(parts, grid, critics=1)[0].max(dim=1).values
+        best_min = model.q_net_target.q_from_parts(parts, grid).min(dim=0).values.max(dim=1).values
+    expected_upper = (data.rewards + (1 - data.dones) * model.gamma * best[:, None]).squeeze(-1)
+    # min over heads at the first head's argmax: never above the first head's max (up to CEM accuracy).
+    assert th.all(target <= expected_upper + 1e-3)
+    assert th.all(
+        target >= (data.rewards + (1 - data.dones) * model.gamma * (best_min[:, None] - 0.05)).squeeze(-1) - 1
+    )
+
+
+def test_save_load_predicts_identically(tmp_path: Path) -> None:
+    model = _point_qtopt(seed=2)
+    model.learn(200)
+    model.save(tmp_path / "qtopt")
+    loaded = QTOpt.load(tmp_path / "qtopt")
+    observations = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]
+    assert_same_predictions(model, loaded, observations)
+    # Deterministic predictions do not depend on the global torch generator.
+    th.manual_seed(123)
+    again, _ = model.predict(observations, deterministic=True)
+    np.testing.assert_array_equal(again, model.predict(observations, deterministic=True)[0])
+
+
+def test_cnn_policy_computes_image_features_once_per_state() -> None:
+    model = QTOpt(
+        "CnnPolicy", gym.make(IMAGE_ENV_ID), seed=0, learning_starts=20, batch_size=8, buffer_size=500,
+        policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(features_dim=16)),
+    )  # fmt: skip
+    model.learn(60)
+    calls: list[int] = []
+    for net in (model.q_net, model.q_net_target):
+        net.features_extractor.register_forward_hook(
+            lambda module, inputs, output: calls.append(len(inputs[0]))
+        )
+    obs = np.stack([gym.make(IMAGE_ENV_ID).reset(seed=s)[0] for s in range(5)])
+    model.predict(obs, deterministic=True)
+    assert calls == [5], "CEM's 64 x 2 samples must reuse one CNN pass per state"
+    calls.clear()
+    model.train(gradient_steps=1, batch_size=8)
+    assert calls == [8, 8], "one CNN pass for s' (target) and one for s (online) per gradient step"
+
+
+def test_rejects_discrete_actions_and_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="Box"):
+        QTOpt("MlpPolicy", gym.make("DGQL/LineGrid-v0"))
+    with pytest.raises(ValueError, match="loss"):
+        QTOpt("MlpPolicy", gym.make(ENV_ID), loss="l1")
+    with pytest.raises(ValueError, match="num_elites"):
+        QTOpt("MlpPolicy", gym.make(ENV_ID), policy_kwargs=dict(cem_samples=4, cem_elites=6))
+
+
+def test_logs_under_train() -> None:
+    model = _point_qtopt(seed=3)
+    model.learn(150)
+    logged = model.logger.name_to_value
+    assert {"train/loss", "train/q_mean", "train/target_q_mean"} <= set(logged)
+
+
+def test_bingrasp_smoke() -> None:
+    for env_id in bingrasp_ids():
+        policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"
+        model = QTOpt(
+            policy, env_id, seed=0, learning_starts=50, batch_size=16, buffer_size=1000,
+            policy_kwargs=dict(net_arch=[32], cem_samples=16, cem_elites=4),
+        )  # fmt: skip
+        model.learn(200)
+        assert model.num_timesteps == 200
