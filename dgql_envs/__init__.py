@@ -77,6 +77,10 @@ for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
         max_episode_steps=_limit,
     )
 
+# Guide-policy curriculum (paper A.2, JSRL) on any id: gym.make("DGQL/Guided-v0", env_id=..., guide="bc.zip").
+# As an id, the eval env of CurriculumCallback and rl_zoo3 can rebuild it from its spec.
+gym.register(id="DGQL/Guided-v0", entry_point="dgql_envs.guide:make_guide_env", max_episode_steps=None)
+
 # BinGrasp (paper A.1.2): robosuite + MuJoCo, imported only when one of these ids is made, so the
 # gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
 # given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and

@@ -28,6 +28,9 @@ Steps of discarded attempts count as replay steps.
   observation (no rendering); returns ``(terminated, truncated)``.
 - ``observe() -> tuple[obs, info]``: the observation of the current state, used after
   ``restore_state``/``replay_step``.
+- ``reset_scene(seed, options) -> None``: what ``reset(seed=...)`` does, without building an
+  observation (used only when this wrapper sits directly on the env). With it, a reset renders
+  exactly one frame: the one returned.
 
 Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``demo_index`` (int),
 ``replay_steps`` (int, this reset, failed attempts included), ``replay_attempts`` (int),
@@ -109,9 +112,11 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         self._restore_state = getattr(base, "restore_state", None)
         self._replay_step = getattr(base, "replay_step", None)
         self._observe = getattr(base, "observe", None)
-        if (self._restore_state is not None or self._replay_step is not None) and self._observe is None:
+        # Only straight around the base env may the wrapper call it past the wrappers in between.
+        self._reset_scene = getattr(base, "reset_scene", None) if env is base else None
+        if (self._restore_state or self._replay_step or self._reset_scene) and self._observe is None:
             raise TypeError(
-                f"{type(base).__name__} defines restore_state/replay_step but no observe(); "
+                f"{type(base).__name__} defines restore_state/replay_step/reset_scene but no observe(); "
                 "the wrapper needs observe() to read the state reached"
             )
 
@@ -140,24 +145,24 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         replay_steps = attempts = 0
         while attempts < self.max_replay_attempts:
             attempts += 1
-            obs, info = self._reset_to_start(demo, options)
+            observed = self._reset_to_start(demo, options)
             ended = False
             for action in demo.actions[:steps]:
                 replay_steps += 1
                 noisy = noisy_action(action, self.action_space, self.replay_noise, self._rng)
-                ended, obs, info = self._replay_one(noisy)
+                ended, observed = self._replay_one(noisy)
                 if ended:
                     break
             if not ended:
                 break
         fallback = ended
         if fallback:
-            obs, info = self._reset_to_start(demo, options)
-        elif steps > 0 and self._replay_step is not None:
+            observed = self._reset_to_start(demo, options)
+        if observed is None:  # the state was reached without building its observation: build it once
             assert self._observe is not None
-            obs, info = self._observe()
+            observed = self._observe()
+        obs, info = observed[0], dict(observed[1])
         self.total_replay_steps += replay_steps
-        info = dict(info)
         info.update(
             curriculum_stage=self._stage,
             demo_index=index,
@@ -167,22 +172,27 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         )
         return obs, info
 
-    def _reset_to_start(self, demo: Demo, options: dict[str, Any] | None) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(seed=demo.reset_seed, options=options)
+    def _reset_to_start(self, demo: Demo, options: dict[str, Any] | None) -> tuple[Any, dict[str, Any]] | None:
+        """Put the env at the demo's start; its (obs, info), or None where none was built."""
+        observed: tuple[Any, dict[str, Any]] | None
+        if self._reset_scene is not None:
+            self._reset_scene(seed=demo.reset_seed, options=options)
+            observed = None
+        else:
+            observed = self.env.reset(seed=demo.reset_seed, options=options)
         if demo.initial_state is not None and self._restore_state is not None:
             self._restore_state(demo.initial_state)
-            assert self._observe is not None
-            obs, info = self._observe()
+            observed = None
         # The seed above rebuilt the demo's scene; the rest of the episode gets fresh env noise.
         self.env.unwrapped.np_random = np.random.default_rng(self._rng.integers(2**63))
-        return obs, info
+        return observed
 
-    def _replay_one(self, action: Any) -> tuple[bool, Any, dict[str, Any]]:
+    def _replay_one(self, action: Any) -> tuple[bool, tuple[Any, dict[str, Any]] | None]:
         if self._replay_step is not None:
             terminated, truncated = self._replay_step(action)
-            return bool(terminated or truncated), None, {}
+            return bool(terminated or truncated), None
         obs, _reward, terminated, truncated, info = self.env.step(action)
-        return bool(terminated or truncated), obs, info
+        return bool(terminated or truncated), (obs, info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         return self.env.step(action)

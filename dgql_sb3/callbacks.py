@@ -86,7 +86,8 @@ class CurriculumCallback(BaseCallback):
         threshold: beta, the success rate needed to move one stage back, in (0, 1].
         eval_freq: evaluate every this many callback calls (one call = one step of every env).
         eval_every_episodes: if set, evaluate after every this many finished training episodes
-            instead (``eval_freq`` is then ignored).
+            instead, while the stage is above 0; at stage 0 there is nothing left to advance and
+            evaluations (for the log) fall back to every ``eval_freq`` calls.
         n_eval_episodes: episodes per evaluation.
         eval_env: env to evaluate in; ``None`` rebuilds one from the training env's spec.
         deterministic: evaluate the greedy policy.
@@ -155,7 +156,7 @@ class CurriculumCallback(BaseCallback):
         return int(sum(self.training_env.get_attr("total_replay_steps")))
 
     def _due(self) -> bool:
-        if self.eval_every_episodes is None:
+        if self.eval_every_episodes is None or self.stage == 0:
             return self.n_calls % self.eval_freq == 0
         self._episodes_since_eval += int(np.sum(self.locals["dones"]))
         if self._episodes_since_eval < self.eval_every_episodes:

@@ -214,9 +214,8 @@ def test_wrapper_replays_render_free_to_the_stage(demos_100, monkeypatch):
         assert info["curriculum_stage"] == num_stages - 1
         assert info["replay_steps"] == replay_length(len(demo), num_stages - 1, num_stages)
         assert obs.shape == (48, 48, 3)
-        # the seeded reset's frame (reused after the restore, same scene) and the state reached;
-        # nothing during the replay
-        assert len(renders) == 2
+        # exactly one frame: the state reached (none for the seeded reset, the restore or the replay)
+        assert renders == [48]
         # the last demo action is terminate: taking it ends the episode with the demo's reward
         _, reward, terminated, truncated, step_info = env.step(demo.actions[-1])
         assert (reward, terminated, truncated, step_info["is_success"]) == (1.0, True, False, True)

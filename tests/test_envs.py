@@ -12,7 +12,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 import dgql_envs
 from dgql_envs import Demo, DemoSet, EnvMaker, load_demos, make_replay_env
 
-ALL_IDS = sorted(env_id for env_id in gym.registry if env_id.startswith("DGQL/"))
+# DGQL/Guided-v0 wraps another id around a guide model it must be given: tests/test_guide.py covers it.
+ALL_IDS = sorted(env_id for env_id in gym.registry if env_id.startswith("DGQL/") and env_id != "DGQL/Guided-v0")
 ROBOT_IDS = {env_id for env_id in ALL_IDS if "BinGrasp" in env_id}
 REPLAY_IDS = [env_id for env_id in ALL_IDS if env_id.endswith("Replay-v0")]
 

@@ -94,3 +94,18 @@ def test_the_curriculum_callback_drives_the_guide_env() -> None:
     assert callback.stage < 19, "success one step from the goal moved the curriculum back"
     assert model.get_env().get_attr("curriculum_stage") == [callback.stage]
     assert callback.replay_steps() > 0
+
+
+def test_registered_guided_id_lets_the_callback_rebuild_its_eval_env(tmp_path) -> None:
+    bc = BC("MlpPolicy", gym.make("DGQL/LineGrid-v0"), demos="demos/linegrid.npz", seed=0,
+            policy_kwargs=dict(net_arch=[16]))
+    bc.pretrain(200)
+    bc.save(tmp_path / "guide.zip")
+    env = gym.make("DGQL/Guided-v0", env_id="DGQL/LineGrid-v0", guide=str(tmp_path / "guide.zip"))
+    assert env.get_wrapper_attr("num_stages") == 20  # the BC guide's measured horizon (19) + 1
+    model = DQN("MlpPolicy", env, seed=0, learning_starts=50, policy_kwargs=dict(net_arch=[16]))
+    callback = CurriculumCallback(threshold=0.01, eval_freq=50, n_eval_episodes=1)  # no eval_env given
+    model.learn(120, callback=callback)
+    assert callback.stage < 19
+    assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
+    assert env.get_wrapper_attr("curriculum_stage") == callback.stage

@@ -192,7 +192,6 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             self._scene_option.geomgroup[0] = 1  # bins, table and floor are collision geoms
             self._hide_robot_collision_geoms()
         self._scene_option.sitegroup[:] = 0
-        self._last_frame: tuple[tuple[int, bytes], np.ndarray] | None = None
         self._elapsed_steps = 0
 
     # -- set-up -----------------------------------------------------------------------------------
@@ -229,12 +228,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        # robosuite draws robot noise and placements from task.rng; make that our seeded generator.
-        self.task.rng = self.np_random
-        self.task.reset()
-        self._sync_controllers()
-        self._elapsed_steps = 0
+        self.reset_scene(seed=seed, options=options)
         return self.observe()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -260,6 +254,15 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         super().close()
 
     # -- replay protocol (see dgql_envs.wrappers) -------------------------------------------------
+    def reset_scene(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        """``reset()`` without building the observation (no frame is rendered)."""
+        super().reset(seed=seed)
+        # robosuite draws robot noise and placements from task.rng; make that our seeded generator.
+        self.task.rng = self.np_random
+        self.task.reset()
+        self._sync_controllers()
+        self._elapsed_steps = 0
+
     def replay_step(self, action: np.ndarray) -> tuple[bool, bool]:
         """One control step of physics and controller, no observation; returns ``(terminated, False)``."""
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
@@ -351,14 +354,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.concatenate(parts).astype(np.float32)
 
     def _render_camera(self, size: int) -> np.ndarray:
-        # The replay wrapper observes the seeded reset and then the restored demo start, which is
-        # the same scene: reuse the frame instead of rendering it twice.
-        key = (size, self._data.qpos.tobytes())
-        if self._last_frame is not None and self._last_frame[0] == key:
-            return self._last_frame[1].copy()
-        frame = self._draw(size)
-        self._last_frame = (key, frame)
-        return frame.copy()
+        return self._draw(size).copy()
 
     def _draw(self, size: int) -> np.ndarray:
         renderer = self._renderers.get(size)

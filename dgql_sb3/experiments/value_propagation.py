@@ -42,15 +42,23 @@ class Args:
 
     layouts: tuple[str, ...] = ("DGQL/RoomsGrid-v0", "DGQL/LineGrid-v0", "DGQL/MazeGrid-v0")
     seeds: int = 5
-    dgql_budget: int = 20_000
+    dgql_budget: int = 10_000
     """policy steps of each DGQL run"""
     dqn_budget: int = 150_000
     """policy steps of each plain DQN run (also the lower bound reported when DQN never solves)"""
     measure_every: int = 250
     """policy steps between Q-error and true-start success measurements, up to the DGQL budget
     (10x sparser after it)"""
+    curriculum_eval_every_episodes: int = 1
+    """DGQL evaluates its stage after every this many training episodes (Algorithm 1: 1); 0 = use
+    --curriculum-eval-freq instead"""
     curriculum_eval_freq: int = 100
+    """policy steps between stage evaluations when not per episode, and at stage 0"""
     n_eval_episodes: int = 10
+    """episodes per curriculum evaluation"""
+    true_start_episodes: int = 1
+    """episodes per true-start measurement: the gridworlds and the greedy policy are deterministic,
+    so one episode from the fixed start decides success"""
     threshold: float = SOLVED
     replay_noise: float = 0.1
     workers: int = 2
@@ -125,7 +133,10 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
     true_start.seed(seed + 20_000)
     result = RunResult(layout, method, seed)
     curriculum = (
-        CurriculumCallback(args.threshold, args.curriculum_eval_freq, args.n_eval_episodes)
+        CurriculumCallback(
+            args.threshold, args.curriculum_eval_freq, args.n_eval_episodes,
+            eval_every_episodes=args.curriculum_eval_every_episodes or None,
+        )
         if method == "dgql"
         else None
     )
@@ -140,7 +151,7 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
                 result.eval_steps.append(curriculum.eval_steps if curriculum else 0)
                 result.stage.append(curriculum.stage if curriculum else 0)
                 result.q_error.append(q_callback.measure())
-                result.success.append(evaluate_success(self.model, true_start, args.n_eval_episodes)[0])
+                result.success.append(evaluate_success(self.model, true_start, args.true_start_episodes)[0])
                 # Past the DGQL horizon a run that stays solved has nothing left to show: stop it.
                 if self.num_timesteps > args.dgql_budget and min(result.success[-3:]) >= SOLVED:
                     result.stopped_solved = True
@@ -181,18 +192,25 @@ def summarise(runs: list[RunResult], args: Args) -> str:
         "",
         f"Seeds: {args.seeds} per method and layout. DQN budget {args.dqn_budget:,} policy steps, DGQL budget "
         f"{args.dgql_budget:,} policy steps. Success is measured from the true start (no replay), "
-        f"{args.n_eval_episodes} greedy episodes every {args.measure_every} policy steps. "
+        f"{args.true_start_episodes} greedy episode(s) every {args.measure_every} policy steps up to "
+        f"{args.dgql_budget:,}, then every {10 * args.measure_every} (the envs and the greedy policy are "
+        "deterministic, so one episode decides). "
         "*Env steps* = policy steps + replayed steps. Curriculum-evaluation steps (DGQL's stage checks, "
-        f"{args.n_eval_episodes} episodes every {args.curriculum_eval_freq} steps) are shown apart.",
+        f"{args.n_eval_episodes} episodes after every "
+        + (f"{args.curriculum_eval_every_episodes} training episode(s)" if args.curriculum_eval_every_episodes
+           else f"{args.curriculum_eval_freq} steps")
+        + ", as in Algorithm 1) are shown apart, and the last column also gives the ratio with them counted "
+        "as DGQL's cost.",
         "",
         "## Env steps to reach success >= 0.8 from the true start (median [min, max] over seeds)",
         "",
         "| layout | method | solved | env steps (incl. replay) | of which replay | curriculum-eval steps "
-        "| DQN / DGQL |",
-        "|---|---|---|---|---|---|---|",
+        "| DQN / DGQL | same, eval steps counted |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for layout in args.layouts:
         medians = {}
+        dgql_with_eval = float("nan")
         for method in ("dgql", "dqn"):
             group = [r for r in runs if r.layout == layout and r.method == method]
             solved = [steps_to_solve(r) for r in group]
@@ -206,14 +224,20 @@ def summarise(runs: list[RunResult], args: Args) -> str:
             cell = f">= {median:,.0f} (budget)" if is_bound else f"{median:,.0f}{spread}"
             if not is_bound and len(got) < len(group):
                 cell += f" ({len(group) - len(got)} unsolved counted at their budget)"
+            if method == "dgql":
+                with_eval = [None if s is None else s[0] + s[1] + s[2] for s in solved]
+                ends = [int(r.env_steps[-1] + r.eval_steps[-1]) for r in group]
+                dgql_with_eval = _median_or_bound(with_eval, ends)[0]
             lines.append(
                 f"| {layout} | {'DGQL+DQN' if method == 'dgql' else 'DQN'} | {len(got)}/{len(group)} | {cell} | "
-                f"{np.median(replay) if replay else 0:,.0f} | {np.median(evals) if evals else 0:,.0f} | |"
+                f"{np.median(replay) if replay else 0:,.0f} | {np.median(evals) if evals else 0:,.0f} | | |"
             )
         dgql_median, dgql_bound = medians["dgql"]
         dqn_median, dqn_bound = medians["dqn"]
-        ratio = "n/a" if dgql_bound else f"{'>= ' if dqn_bound else ''}{dqn_median / dgql_median:.1f}x"
-        lines[-1] = lines[-1][: -len(" |")] + f" {ratio} |"
+        bound = ">= " if dqn_bound else ""
+        ratio = "n/a" if dgql_bound else f"{bound}{dqn_median / dgql_median:.1f}x"
+        ratio_eval = "n/a" if dgql_bound else f"{bound}{dqn_median / dgql_with_eval:.2f}x"
+        lines[-1] = lines[-1][: -len(" | |")] + f" {ratio} | {ratio_eval} |"
     lines += [
         "",
         "Where DQN is marked *(budget)*, more than half of its seeds never reached 0.8 within the budget, so "
@@ -309,7 +333,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             dqn_budget=1_000,
             measure_every=250,
             curriculum_eval_freq=100,
-            n_eval_episodes=3,
+            n_eval_episodes=3, curriculum_eval_every_episodes=0,
         )
     return args
 
