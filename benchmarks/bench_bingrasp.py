@@ -239,7 +239,7 @@ def main() -> None:
     print(f"## Reset cost with demo replay (bingrasp_100.npz, image obs, mean of {repeats} resets)")
     print("stage  replayed steps  reset ms  physics ms of those steps  ratio")
     for stage, steps, reset_s, physics_s in bench_reset_cost("bingrasp_100.npz", repeats):
-        ratio = f"{reset_s / physics_s:5.2f}" if physics_s > 0 else "  n/a (no replay: soft reset + one frame)"
+        ratio = f"{reset_s / physics_s:5.2f}" if steps > 0 else "  n/a (no replay: soft reset + one frame)"
         print(f"{stage:5d}  {steps:14.1f}  {1000 * reset_s:8.1f}  {1000 * physics_s:25.1f}  {ratio}")
     print()
 

@@ -171,7 +171,7 @@ class GuidePolicyCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         self._observe = observe
 
     @property
-    def spec(self) -> EnvSpec | None:
+    def spec(self) -> EnvSpec | None:  # type: ignore[override]
         """The inner env's spec (the guide, a live object, cannot be part of a rebuildable spec)."""
         return self.env.spec
 

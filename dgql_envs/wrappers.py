@@ -120,8 +120,8 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
                 "the wrapper needs observe() to read the state reached"
             )
 
-    @property  # type: ignore[override]
-    def spec(self) -> EnvSpec | None:
+    @property
+    def spec(self) -> EnvSpec | None:  # type: ignore[override]
         """The inner env's spec: for the registered ids this wrapper is part of the entry point."""
         return self.env.spec
 

@@ -74,9 +74,10 @@ class CurriculumCallback(BaseCallback):
 
     Paper, Algorithm 1, lines 19-22: every ``eval_freq`` calls (or, with ``eval_every_episodes``,
     after every that many finished training episodes, as in Algorithm 1 where it is 1), run
-    ``n_eval_episodes`` in the eval env at stage ``L``; if the success rate is at least ``threshold`` (beta) and ``L > 0``, move every
-    training and eval env to ``L - 1`` (one stage per evaluation). The stage is stored on the model
-    (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage.
+    ``n_eval_episodes`` in the eval env at stage ``L``; if the success rate is at least ``threshold``
+    (beta) and ``L > 0``, move every training and eval env to ``L - 1`` (one stage per evaluation).
+    The stage is stored on the model (``model.dgql_curriculum_stage``), so a saved and reloaded
+    model resumes at its stage.
 
     Logged: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps`` (replayed
     env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on curriculum

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-import dgql_envs  # noqa: F401
+import dgql_envs
 from dgql_sb3.bc import BC
 from dgql_sb3.buffers import demo_transitions
 from tests.point_reach import ENV_ID, assert_same_predictions, bingrasp_ids, controller_demos, mean_return
@@ -79,9 +80,12 @@ def test_needs_demos() -> None:
 
 def test_bingrasp_smoke() -> None:
     for env_id in bingrasp_ids():
-        demos = Path(dgql_envs.DEMOS_DIR / "bingrasp_100.npz")
-        if not demos.is_file():
+        path = Path(dgql_envs.DEMOS_DIR / "bingrasp_100.npz")
+        if not path.is_file():
             pytest.skip("demos/bingrasp_100.npz is not shipped yet")
+        shipped = dgql_envs.load_demos(path)
+        # Five demos: each is replayed through the real env (re-rendered) to rebuild its observations.
+        demos = dataclasses.replace(shipped, demos=shipped.demos[:5])
         policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"
         model = BC(
             policy,

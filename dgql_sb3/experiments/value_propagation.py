@@ -41,6 +41,7 @@ class Args:
     """Settings of the study; every field is a command-line flag (``--dqn-budget 50000``)."""
 
     layouts: tuple[str, ...] = ("DGQL/RoomsGrid-v0", "DGQL/LineGrid-v0", "DGQL/MazeGrid-v0")
+    """gridworld ids; ``id:key=value`` makes a variant, e.g. ``DGQL/LineGrid-v0:length=40``"""
     seeds: int = 5
     dgql_budget: int = 10_000
     """policy steps of each DGQL run"""
@@ -110,6 +111,18 @@ class RunResult:
         return np.asarray(self.timesteps) + np.asarray(self.replay_steps)
 
 
+def parse_layout(layout: str) -> tuple[str, dict[str, int]]:
+    """``"DGQL/LineGrid-v0:length=40"`` -> ``("DGQL/LineGrid-v0", {"length": 40})`` (integer kwargs)."""
+    env_id, _, rest = layout.partition(":")
+    kwargs = {}
+    for item in filter(None, rest.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not value.lstrip("-").isdigit():
+            raise ValueError(f"layout kwargs are written key=integer, e.g. DGQL/LineGrid-v0:length=40; got {item!r}")
+        kwargs[key] = int(value)
+    return env_id, kwargs
+
+
 def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> RunResult:
     """Train DQN (``method="dqn"``) or DGQL+DQN (``"dgql"``) on ``layout`` and measure it."""
     import gymnasium as gym
@@ -119,17 +132,24 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
     from stable_baselines3.common.callbacks import BaseCallback
 
     import dgql_envs
+    from dgql_envs.make_demos import gridworld_demo_set
     from dgql_sb3.callbacks import CurriculumCallback, QErrorCallback, evaluate_success
 
     torch.set_num_threads(1)
-    demo_file = dgql_envs.GRIDWORLDS[layout][2]
-    if method == "dgql":
-        env = gym.make(layout, demos=dgql_envs.shipped_demos(demo_file), replay_noise=args.replay_noise)
+    env_id, env_kwargs = parse_layout(layout)
+    if env_kwargs:  # a variant (e.g. a longer line grid): its own demo and time limit
+        demos: Any = gridworld_demo_set(env_id, env_kwargs=env_kwargs)
+        limit = gym.make(env_id, **env_kwargs).unwrapped.default_max_episode_steps
+        env_kwargs = {**env_kwargs, "max_episode_steps": limit}
     else:
-        env = gym.make(layout)
+        demos = dgql_envs.shipped_demos(dgql_envs.GRIDWORLDS[env_id][2])
+    if method == "dgql":
+        env = gym.make(env_id, demos=demos, replay_noise=args.replay_noise, **env_kwargs)
+    else:
+        env = gym.make(env_id, **env_kwargs)
     kwargs = dict(DQN_KWARGS, exploration_fraction=min(1.0, EXPLORATION_STEPS / budget))
     model = DQN("MlpPolicy", env, seed=seed, **kwargs)
-    true_start = BaseAlgorithm._wrap_env(gym.make(layout))  # no demos: the true start
+    true_start = BaseAlgorithm._wrap_env(gym.make(env_id, **env_kwargs))  # no demos: the true start
     true_start.seed(seed + 20_000)
     result = RunResult(layout, method, seed)
     curriculum = (
