@@ -132,13 +132,11 @@ def assert_same_predictions(model: Any, loaded: Any, observations: np.ndarray) -
 
 def bingrasp_ids() -> list[str]:
     """The BinGrasp ids to smoke-test, or a skip if robosuite or the ids are missing."""
-    import os
 
     import pytest
 
-    # MuJoCo picks its GL backend when first imported: headless EGL, as dgql_envs.bingrasp does.
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    pytest.importorskip("robosuite")
+    # The package's own quiet import: headless EGL chosen before MuJoCo loads, warnings silenced.
+    pytest.importorskip("dgql_envs.bingrasp._robosuite")
     ids = ["DGQL/BinGrasp-v0", "DGQL/BinGraspState-v0"]
     if any(env_id not in gym.registry for env_id in ids):
         pytest.skip("the BinGrasp ids are not registered yet")

@@ -24,7 +24,7 @@ def _params(ids):
 
 def _make(env_id, **kwargs):
     if env_id in ROBOT_IDS:
-        pytest.importorskip("robosuite")
+        pytest.importorskip("dgql_envs.bingrasp._robosuite")  # the quiet, headless robosuite import
     return gym.make(env_id, **kwargs)
 
 
@@ -77,8 +77,9 @@ def _same(a, b):
 @pytest.mark.parametrize("env_id", _params(ALL_IDS))
 def test_same_seed_gives_the_same_episodes_including_replay_noise(env_id):
     kwargs = {"replay_noise": 0.3} if env_id in REPLAY_IDS else {}
-    a = _rollout(_make(env_id, **kwargs), seed=3)
-    b = _rollout(_make(env_id, **kwargs), seed=3)
+    steps = 25 if env_id in ROBOT_IDS else 60  # a robosuite step costs ~10 ms
+    a = _rollout(_make(env_id, **kwargs), seed=3, steps=steps)
+    b = _rollout(_make(env_id, **kwargs), seed=3, steps=steps)
     _same(a, b)
 
 
@@ -90,13 +91,13 @@ def test_different_seeds_give_different_noisy_replays():
 @pytest.mark.parametrize("env_id", _params(ALL_IDS))
 def test_env_pickles_and_behaves_the_same_after(env_id):
     kwargs = {"replay_noise": 0.2} if env_id in REPLAY_IDS else {}
-    if env_id in ROBOT_IDS:
-        pytest.skip("a robosuite env holds ctypes pointers and does not pickle; its constructor does (EnvMaker)")
     env = _make(env_id, **kwargs)
-    clone = pickle.loads(pickle.dumps(env))
-    _same(_rollout(env, seed=1), _rollout(clone, seed=1))
+    if env_id not in ROBOT_IDS:  # a robosuite env holds ctypes pointers; its constructor (EnvMaker) pickles
+        clone = pickle.loads(pickle.dumps(env))
+        _same(_rollout(env, seed=1), _rollout(clone, seed=1))
     maker = pickle.loads(pickle.dumps(EnvMaker(env_id, **kwargs)))
-    _same(_rollout(maker(), seed=2), _rollout(_make(env_id, **kwargs), seed=2))
+    steps = 10 if env_id in ROBOT_IDS else 60
+    _same(_rollout(maker(), seed=2, steps=steps), _rollout(_make(env_id, **kwargs), seed=2, steps=steps))
 
 
 @pytest.mark.parametrize("vec_cls", [DummyVecEnv, SubprocVecEnv])
