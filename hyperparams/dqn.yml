@@ -2,7 +2,7 @@
 #   plain DQN:  rl_zoo3 train --algo dqn --env DGQL/LineGrid-v0 --gym-packages dgql_envs -conf hyperparams/dqn.yml
 #   DGQL+DQN:   rl_zoo3 train --algo dqn --env DGQL/LineGridReplay-v0 --gym-packages dgql_envs -conf hyperparams/dqn.yml
 # The ...Replay-v0 ids load the shipped shortest-path demo (demos/*.npz); DGQL = DQN + CurriculumCallback.
-# The DQN settings match dgql_sb3/experiments/value_propagation.py (DQN_KWARGS) so results compare.
+# The DQN and curriculum settings match dgql_sb3/experiments/value_propagation.py so results compare.
 
 default_gridworld: &gridworld
   policy: 'MlpPolicy'
@@ -33,7 +33,8 @@ DGQL/RoomsGridReplay-v0:
   callback:
     - dgql_sb3.CurriculumCallback:
         threshold: 0.8
-        eval_freq: 100
+        eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
+        eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10
 
 DGQL/LineGrid-v0:
@@ -50,7 +51,8 @@ DGQL/LineGridReplay-v0:
   callback:
     - dgql_sb3.CurriculumCallback:
         threshold: 0.8
-        eval_freq: 100
+        eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
+        eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10
 
 DGQL/MazeGrid-v0:
@@ -67,5 +69,6 @@ DGQL/MazeGridReplay-v0:
   callback:
     - dgql_sb3.CurriculumCallback:
         threshold: 0.8
-        eval_freq: 100
+        eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
+        eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10

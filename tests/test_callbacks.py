@@ -126,3 +126,28 @@ def test_success_eval_callback_reads_is_success(line_demos):
     model.learn(300, callback=callback)
     assert [t for t, _ in callback.history] == [100, 200, 300]
     assert all(s in (0.0, 0.5, 1.0) for _, s in callback.history)
+
+
+def test_eval_every_episode_as_in_algorithm_1(line_demos):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EpisodeEnds(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.times = []
+
+        def _on_step(self):
+            if self.locals["dones"][0]:
+                self.times.append(self.num_timesteps)
+            return True
+
+    env = _line6(line_demos)
+    model = DQN("MlpPolicy", env, seed=0, **FAST_DQN)
+    ends = EpisodeEnds()
+    callback = CurriculumCallback(threshold=1.0, eval_every_episodes=1, eval_freq=10_000, n_eval_episodes=1)
+    model.learn(300, callback=[ends, callback])
+    above_zero = [r.timesteps for r in callback.history if r.evaluated_stage > 0]
+    assert len(above_zero) > 3
+    assert above_zero == ends.times[: len(above_zero)], "one evaluation at the end of every episode"
+    with pytest.raises(ValueError, match="eval_every_episodes"):
+        CurriculumCallback(eval_every_episodes=0)
