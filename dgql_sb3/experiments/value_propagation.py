@@ -62,6 +62,8 @@ class Args:
     so one episode from the fixed start decides success"""
     threshold: float = SOLVED
     replay_noise: float = 0.1
+    exploration_steps: int = 10_000
+    """steps over which epsilon decays from 1 to 0.1, equal for both methods whatever their budget"""
     workers: int = 2
     out: Path = Path("docs")
     quick: bool = False
@@ -85,8 +87,6 @@ DQN_KWARGS: dict[str, Any] = dict(
     exploration_final_eps=0.1,
     policy_kwargs=dict(net_arch=[64, 64]),
 )
-EXPLORATION_STEPS = 10_000
-"""steps over which epsilon decays, equal for both methods whatever their budget"""
 
 
 @dataclass
@@ -147,7 +147,7 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
         env = gym.make(env_id, demos=demos, replay_noise=args.replay_noise, **env_kwargs)
     else:
         env = gym.make(env_id, **env_kwargs)
-    kwargs = dict(DQN_KWARGS, exploration_fraction=min(1.0, EXPLORATION_STEPS / budget))
+    kwargs = dict(DQN_KWARGS, exploration_fraction=min(1.0, args.exploration_steps / budget))
     model = DQN("MlpPolicy", env, seed=seed, **kwargs)
     true_start = BaseAlgorithm._wrap_env(gym.make(env_id, **env_kwargs))  # no demos: the true start
     true_start.seed(seed + 20_000)

@@ -1,0 +1,14 @@
+"""The examples in the docstrings of the core modules run as written (from the repository root)."""
+
+import doctest
+
+import pytest
+
+import dgql_envs.replay
+import dgql_envs.wrappers
+
+
+@pytest.mark.parametrize("module", [dgql_envs.replay, dgql_envs.wrappers])
+def test_docstring_examples(module):
+    result = doctest.testmod(module, raise_on_error=False)
+    assert result.attempted > 0 and result.failed == 0
