@@ -37,10 +37,10 @@ from typing import Any, Protocol, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 
 from dgql_envs.replay import replay_length, validate_stage
+from dgql_envs.wrappers import CurriculumStages
 
 
 class GuidePolicy(Protocol):
@@ -101,7 +101,7 @@ def measure_guide_horizon(
     return int(math.ceil(float(np.mean(lengths))))
 
 
-class GuidePolicyCurriculum(gym.Wrapper[Any, Any, Any, Any]):
+class GuidePolicyCurriculum(CurriculumStages):
     """Roll a guide policy out for ``floor(h * L / K)`` steps at every reset, at a settable stage ``L``.
 
     Args:
@@ -169,20 +169,6 @@ class GuidePolicyCurriculum(gym.Wrapper[Any, Any, Any, Any]):
         replay_step, observe = getattr(base, "replay_step", None), getattr(base, "observe", None)
         self._replay_step = replay_step if replay_step is not None and observe is not None else None
         self._observe = observe
-
-    @property
-    def spec(self) -> EnvSpec | None:  # type: ignore[override]
-        """The inner env's spec (the guide, a live object, cannot be part of a rebuildable spec)."""
-        return self.env.spec
-
-    @property
-    def curriculum_stage(self) -> int:
-        """The current stage ``L`` (0 = true start, ``num_stages - 1`` = most guide steps)."""
-        return self._stage
-
-    def set_curriculum_stage(self, stage: int) -> None:
-        """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
-        self._stage = validate_stage(stage, self.num_stages)
 
     def guide_steps(self, stage: int | None = None) -> int:
         """``h_L``: guide steps at ``stage`` (default: the current one)."""

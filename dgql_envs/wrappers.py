@@ -56,7 +56,33 @@ from dgql_envs.replay import default_num_stages, noisy_action, replay_length, va
 DemoSource = DemoSet | str | os.PathLike[str]
 
 
-class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
+class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
+    """The stage interface every curriculum wrapper shares, which :class:`~dgql_sb3.CurriculumCallback` drives.
+
+    Subclasses set ``num_stages``, ``_stage`` and ``total_replay_steps`` and do their work in ``reset()``.
+    """
+
+    num_stages: int
+    _stage: int
+    total_replay_steps: int
+
+    @property
+    def spec(self) -> EnvSpec | None:  # type: ignore[override]
+        """The inner env's spec: for the registered ids the wrapper is part of the entry point, and a
+        wrapper holding live objects (a guide policy) cannot be part of a rebuildable spec."""
+        return self.env.spec
+
+    @property
+    def curriculum_stage(self) -> int:
+        """The current stage ``L`` (0 = true start, ``num_stages - 1`` = closest to the goal)."""
+        return self._stage
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
+        self._stage = validate_stage(stage, self.num_stages)
+
+
+class DemoReplayCurriculum(CurriculumStages):
     """Noisy partial replay of demonstrations at every reset, at a settable curriculum stage.
 
     Args:
@@ -119,20 +145,6 @@ class DemoReplayCurriculum(gym.Wrapper[Any, Any, Any, Any]):
                 f"{type(base).__name__} defines restore_state/replay_step/reset_scene but no observe(); "
                 "the wrapper needs observe() to read the state reached"
             )
-
-    @property
-    def spec(self) -> EnvSpec | None:  # type: ignore[override]
-        """The inner env's spec: for the registered ids this wrapper is part of the entry point."""
-        return self.env.spec
-
-    @property
-    def curriculum_stage(self) -> int:
-        """The current stage ``L`` (0 = true start, ``num_stages - 1`` = closest to the goal)."""
-        return self._stage
-
-    def set_curriculum_stage(self, stage: int) -> None:
-        """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
-        self._stage = validate_stage(stage, self.num_stages)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

@@ -136,10 +136,11 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
     from dgql_sb3.callbacks import CurriculumCallback, QErrorCallback, evaluate_success
 
     torch.set_num_threads(1)
-    env_id, env_kwargs = parse_layout(layout)
+    env_id, layout_kwargs = parse_layout(layout)
+    env_kwargs: dict[str, Any] = dict(layout_kwargs)
     if env_kwargs:  # a variant (e.g. a longer line grid): its own demo and time limit
         demos: Any = gridworld_demo_set(env_id, env_kwargs=env_kwargs)
-        limit = gym.make(env_id, **env_kwargs).unwrapped.default_max_episode_steps
+        limit = gym.make(env_id, **env_kwargs).unwrapped.default_max_episode_steps  # type: ignore[attr-defined]
         env_kwargs = {**env_kwargs, "max_episode_steps": limit}
     else:
         demos = dgql_envs.shipped_demos(dgql_envs.GRIDWORLDS[env_id][2])
