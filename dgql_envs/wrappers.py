@@ -32,9 +32,16 @@ Steps of discarded attempts count as replay steps.
   observation (used only when this wrapper sits directly on the env). With it, a reset renders
   exactly one frame: the one returned.
 
+**Start-state reuse** (opt-in, ``start_pool_size > 0``; see :mod:`dgql_envs.start_pool`): the exact
+states that noisy replays reached at the current stage are kept (``capture_state()``), and once
+``start_pool_size`` are pooled a reset restores a uniformly drawn one (``restore_state()``) with
+probability ``1 - fresh_replay_share`` instead of replaying. Restored starts replay no step; they
+are counted in ``total_restored_starts``. A stage change empties the pool. It needs an env with
+``capture_state``/``restore_state`` (the gridworlds and BinGrasp) and is refused otherwise.
+
 Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``demo_index`` (int),
 ``replay_steps`` (int, this reset, failed attempts included), ``replay_attempts`` (int),
-``replay_fallback`` (bool).
+``replay_fallback`` (bool), ``restored_start`` (bool, the start came from the pool).
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ from gymnasium.utils import seeding
 
 from dgql_envs.demos import Demo, DemoSet, load_demos
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length, validate_stage
+from dgql_envs.start_pool import StartPool, validate_pool_settings
 
 DemoSource = DemoSet | str | os.PathLike[str]
 
@@ -65,6 +73,8 @@ class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
     num_stages: int
     _stage: int
     total_replay_steps: int
+    #: Resets that restored a pooled start instead of replaying (0 where there is no start reuse).
+    total_restored_starts: int = 0
 
     @property
     def spec(self) -> EnvSpec | None:  # type: ignore[override]
@@ -95,6 +105,8 @@ class DemoReplayCurriculum(CurriculumStages):
         env_id: the id the env was made from, checked against the demo set's (``None`` skips).
         env_kwargs: the env's constructor kwargs, checked against the set's recorded ones.
         ignored_kwargs: constructor kwargs that do not change dynamics (skipped in that check).
+        start_pool_size: opt-in start-state reuse: replay end states kept per stage (0 = off, the paper).
+        fresh_replay_share: with a full pool, the chance that a reset replays afresh instead of restoring.
 
     Example:
         >>> import gymnasium as gym, dgql_envs
@@ -115,6 +127,8 @@ class DemoReplayCurriculum(CurriculumStages):
         env_id: str | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
         ignored_kwargs: Sequence[str] = ("render_mode",),
+        start_pool_size: int = 0,
+        fresh_replay_share: float = 0.25,
     ) -> None:
         super().__init__(env)
         if not isinstance(replay_noise, (int, float)) or replay_noise < 0:
@@ -145,12 +159,33 @@ class DemoReplayCurriculum(CurriculumStages):
                 f"{type(base).__name__} defines restore_state/replay_step/reset_scene but no observe(); "
                 "the wrapper needs observe() to read the state reached"
             )
+        start_pool_size, fresh_replay_share = validate_pool_settings(start_pool_size, fresh_replay_share)
+        self._capture_state = getattr(base, "capture_state", None)
+        self.start_pool: StartPool | None = None
+        if start_pool_size > 0:
+            if self._capture_state is None or self._restore_state is None or self._observe is None:
+                raise TypeError(
+                    f"start_pool_size={start_pool_size} needs an env that can capture and restore its exact state "
+                    f"(capture_state, restore_state and observe on env.unwrapped); {type(base).__name__} lacks "
+                    "them: use start_pool_size=0 (one fresh replay per reset)"
+                )
+            self.start_pool = StartPool(start_pool_size, fresh_replay_share)
+        self.total_restored_starts = 0
+
+    def set_curriculum_stage(self, stage: int) -> None:
+        """Set the stage used from the next reset on (a new stage empties the start pool)."""
+        stage = validate_stage(stage, self.num_stages)
+        if stage != self._stage and self.start_pool is not None:
+            self.start_pool.clear()
+        self._stage = stage
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         if seed is not None:
             self._rng, _ = seeding.np_random(seed)
+        if self.start_pool is not None and not self.start_pool.wants_fresh_replay(self._rng):
+            return self._restore_pooled_start()
         index = int(self._rng.integers(len(self.demos)))
         demo = self.demos[index]
         steps = replay_length(len(demo), self._stage, self.num_stages)
@@ -175,12 +210,35 @@ class DemoReplayCurriculum(CurriculumStages):
             observed = self._observe()
         obs, info = observed[0], dict(observed[1])
         self.total_replay_steps += replay_steps
+        if self.start_pool is not None and not fallback and steps > 0:
+            assert self._capture_state is not None
+            self.start_pool.add(self._capture_state(), index)
         info.update(
             curriculum_stage=self._stage,
             demo_index=index,
             replay_steps=replay_steps,
             replay_attempts=attempts,
             replay_fallback=fallback,
+            restored_start=False,
+        )
+        return obs, info
+
+    def _restore_pooled_start(self) -> tuple[Any, dict[str, Any]]:
+        """Start the episode from a pooled replay end state: no replay, one observation built."""
+        assert self.start_pool is not None and self._restore_state is not None and self._observe is not None
+        start = self.start_pool.draw(self._rng)
+        self._restore_state(start.state)
+        self.env.unwrapped.np_random = np.random.default_rng(self._rng.integers(2**63))
+        obs, info = self._observe()
+        self.total_restored_starts += 1
+        info = dict(info)
+        info.update(
+            curriculum_stage=self._stage,
+            demo_index=start.demo_index,
+            replay_steps=0,
+            replay_attempts=0,
+            replay_fallback=False,
+            restored_start=True,
         )
         return obs, info
 
@@ -225,6 +283,8 @@ def make_curriculum_env(
     num_stages: int | None = None,
     replay_noise: float = 0.0,
     max_replay_attempts: int = 10,
+    start_pool_size: int = 0,
+    fresh_replay_share: float = 0.25,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
     """Entry point of the registered ids: ``env_cls(**env_kwargs)``, wrapped when ``demos`` is given.
@@ -250,6 +310,8 @@ def make_curriculum_env(
         env_id=env_id,
         env_kwargs=effective_kwargs(env_cls, env_kwargs),
         ignored_kwargs=ignored,
+        start_pool_size=start_pool_size,
+        fresh_replay_share=fresh_replay_share,
     )
 
 
@@ -260,6 +322,8 @@ def make_replay_env(
     num_stages: int | None = None,
     replay_noise: float = 0.0,
     max_episode_steps: int | None = None,
+    start_pool_size: int = 0,
+    fresh_replay_share: float = 0.25,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
     """Any registered Gymnasium id (e.g. ``"FrozenLake-v1"``) with noisy partial demo replay.
@@ -279,6 +343,8 @@ def make_replay_env(
         replay_noise=replay_noise,
         env_id=spec.id,
         env_kwargs={**spec.kwargs, **env_kwargs},
+        start_pool_size=start_pool_size,
+        fresh_replay_share=fresh_replay_share,
     )
     if limit is not None:
         env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)

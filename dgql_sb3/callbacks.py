@@ -81,7 +81,8 @@ class CurriculumCallback(BaseCallback):
 
     Logged: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps`` (replayed
     env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on curriculum
-    evaluations so far). ``history`` keeps one :class:`CurriculumRecord` per evaluation.
+    evaluations so far), ``curriculum/restored_starts`` (training resets that restored a pooled
+    start instead of replaying, see ``start_pool_size`` of the curriculum envs). ``history`` keeps one :class:`CurriculumRecord` per evaluation.
 
     Args:
         threshold: beta, the success rate needed to move one stage back, in (0, 1].
@@ -156,6 +157,11 @@ class CurriculumCallback(BaseCallback):
         assert self.training_env is not None
         return int(sum(self.training_env.get_attr("total_replay_steps")))
 
+    def restored_starts(self) -> int:
+        """Resets of all training envs that restored a pooled start instead of replaying (start reuse)."""
+        assert self.training_env is not None
+        return int(sum(self.training_env.get_attr("total_restored_starts")))
+
     def _due(self) -> bool:
         if self.eval_every_episodes is None or self.stage == 0:
             return self.n_calls % self.eval_freq == 0
@@ -188,6 +194,7 @@ class CurriculumCallback(BaseCallback):
         self.logger.record("curriculum/success", success)
         self.logger.record("curriculum/replay_steps", replay)
         self.logger.record("curriculum/eval_steps", self.eval_steps)
+        self.logger.record("curriculum/restored_starts", self.restored_starts())
         return True
 
 

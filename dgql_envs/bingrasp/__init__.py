@@ -34,6 +34,8 @@ def make_bingrasp(
     num_stages: int | None = None,
     replay_noise: float = 0.0,
     max_replay_attempts: int = 10,
+    start_pool_size: int = 0,
+    fresh_replay_share: float = 0.25,
     shipped_demos: str | None = None,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
@@ -41,8 +43,8 @@ def make_bingrasp(
 
     Args:
         demos: a demo set or file; ``None`` uses ``shipped_demos`` (the ``...Replay-v0`` ids) or none.
-        curriculum_stage, num_stages, replay_noise, max_replay_attempts: see
-            :class:`dgql_envs.wrappers.DemoReplayCurriculum`.
+        curriculum_stage, num_stages, replay_noise, max_replay_attempts, start_pool_size,
+            fresh_replay_share: see :class:`dgql_envs.wrappers.DemoReplayCurriculum`.
         shipped_demos: file name in ``demos/`` used when ``demos`` is ``None``.
         **env_kwargs: forwarded to :class:`BinGraspEnv` (``observation``, ``image_size``, ...).
     """
@@ -61,6 +63,8 @@ def make_bingrasp(
         num_stages=num_stages,
         replay_noise=replay_noise,
         max_replay_attempts=max_replay_attempts,
+        start_pool_size=start_pool_size,
+        fresh_replay_share=fresh_replay_share,
         **env_kwargs,
     )
 
