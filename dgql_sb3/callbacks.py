@@ -82,7 +82,8 @@ class CurriculumCallback(BaseCallback):
     Logged: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps`` (replayed
     env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on curriculum
     evaluations so far), ``curriculum/restored_starts`` (training resets that restored a pooled
-    start instead of replaying, see ``start_pool_size`` of the curriculum envs). ``history`` keeps one :class:`CurriculumRecord` per evaluation.
+    start instead of replaying, see ``start_pool_size`` of the curriculum envs). ``history`` keeps
+    one :class:`CurriculumRecord` per evaluation.
 
     Args:
         threshold: beta, the success rate needed to move one stage back, in (0, 1].
