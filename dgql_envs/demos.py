@@ -7,7 +7,8 @@ array                     shape / dtype          meaning
 ========================  =====================  ==================================================
 ``meta``                  0-d ``str``            JSON: ``format`` ("dgql-demos"), ``format_version``,
                                                  ``env_id``, ``env_kwargs``, ``package_version``,
-                                                 ``num_demos``, ``extras`` (str -> str)
+                                                 ``num_demos``, ``extras`` (str -> str),
+                                                 ``dynamics_version`` (str or null, format 2)
 ``lengths``               (N,) int64             number of actions of each demo, all >= 1
 ``reset_seeds``           (N,) int64             seed for ``env.reset(seed=...)`` that rebuilds the
                                                  demo's initial scene
@@ -18,7 +19,11 @@ array                     shape / dtype          meaning
 ``observations``          (sum (T+1), *O)        optional: observations, initial one included
 ========================  =====================  ==================================================
 
-Version history: 1 is the first format.
+Version history: 1 is the first format. 2 adds ``meta.dynamics_version``: the env's
+``dynamics_version`` attribute when the set was recorded (``null`` for envs without one). A set
+whose dynamics version differs from the env's is refused, so a set recorded with other dynamics
+(another arm drive, an older physics model) can never replay silently somewhere else; a format-1
+file, which has none, is refused by an env that has one.
 
 Writing is atomic (a temporary file in the same folder, fsync, then rename), so an interrupted
 save never leaves a half-written set behind. Loading validates everything it reads and raises
@@ -41,7 +46,7 @@ import numpy as np
 from gymnasium import spaces
 
 FORMAT_NAME = "dgql-demos"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 _REQUIRED_ARRAYS = ("meta", "lengths", "reset_seeds", "successes", "actions", "rewards")
 _OPTIONAL_ARRAYS = ("initial_states", "observations")
@@ -108,6 +113,7 @@ class DemoSet:
         demos: the demonstrations, at least one.
         package_version: ``dgql_envs.__version__`` that wrote the set.
         extras: free-form strings stored with the set (e.g. a simulator model XML).
+        dynamics_version: the recording env's ``dynamics_version`` (``None``: it had none).
     """
 
     env_id: str
@@ -115,6 +121,7 @@ class DemoSet:
     demos: tuple[Demo, ...]
     package_version: str
     extras: Mapping[str, str] = field(default_factory=dict)
+    dynamics_version: str | None = None
 
     def __post_init__(self) -> None:
         if len(self.demos) == 0:
@@ -160,6 +167,7 @@ class DemoSet:
         action_space: spaces.Space,
         env_kwargs: Mapping[str, Any] | None = None,
         ignored_kwargs: Sequence[str] = (),
+        dynamics_version: str | None = None,
     ) -> None:
         """Raise :class:`DemoMismatchError` unless this set can be replayed in the given env.
 
@@ -170,11 +178,22 @@ class DemoSet:
             env_kwargs: the env's constructor kwargs; a recorded kwarg with another value here
                 is a mismatch (the demo was made in another world).
             ignored_kwargs: kwargs that do not change the dynamics (render mode, image size).
+            dynamics_version: the env's ``dynamics_version``; ``None`` (an env without one) skips
+                the check.
         """
         if env_id is not None and env_id != self.env_id:
             raise DemoMismatchError(
                 f"these demos were recorded on {self.env_id!r} but the env is {env_id!r}; "
                 "record demos for this env (see `python -m dgql_envs.make_demos --help`)"
+            )
+        if dynamics_version is not None and self.dynamics_version != dynamics_version:
+            recorded = "no dynamics version (a format-1 file)" if self.dynamics_version is None else (
+                f"dynamics {self.dynamics_version!r}"
+            )
+            raise DemoMismatchError(
+                f"these demos were recorded with {recorded} but the env has dynamics {dynamics_version!r}: "
+                "replayed there they would land elsewhere; record them again "
+                "(see `python -m dgql_envs.make_demos --help`)"
             )
         if env_kwargs is not None:
             for key, recorded in self.env_kwargs.items():
@@ -248,6 +267,7 @@ def save_demos(demo_set: DemoSet, path: str | os.PathLike[str]) -> Path:
         "package_version": demo_set.package_version or __version__,
         "num_demos": len(demo_set),
         "extras": dict(demo_set.extras),
+        "dynamics_version": demo_set.dynamics_version,
     }
     arrays: dict[str, np.ndarray] = {
         "meta": np.array(json.dumps(meta)),
@@ -319,6 +339,9 @@ def _from_arrays(arrays: dict[str, np.ndarray], where: str) -> DemoSet:
     for key, kind in (("env_id", str), ("env_kwargs", dict), ("package_version", str), ("extras", dict)):
         if not isinstance(meta.get(key), kind):
             raise DemoFormatError(f"{where}: meta.{key} must be a {kind.__name__}, got {meta.get(key)!r}")
+    dynamics = meta.get("dynamics_version")
+    if dynamics is not None and not isinstance(dynamics, str):
+        raise DemoFormatError(f"{where}: meta.dynamics_version must be a string or null, got {dynamics!r}")
     lengths = arrays["lengths"]
     n = len(lengths)
     if lengths.ndim != 1 or not np.issubdtype(lengths.dtype, np.integer):
@@ -375,4 +398,5 @@ def _from_arrays(arrays: dict[str, np.ndarray], where: str) -> DemoSet:
         demos=tuple(demos),
         package_version=meta["package_version"],
         extras=meta["extras"],
+        dynamics_version=dynamics,
     )

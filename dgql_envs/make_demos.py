@@ -2,7 +2,7 @@
 
 ``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
 ``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
-``DGQL/BinGrasp-v0`` with a progress bar (about 4 demos/s on one core).
+``DGQL/BinGrasp-v0`` with a progress bar (about 15 demos/s on one core).
 """
 
 from __future__ import annotations
@@ -66,12 +66,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     grasp.add_argument("--episodes", type=int, default=100, help="number of successful demos in the set")
     grasp.add_argument("--seed", type=int, default=0, help="first scene seed (scenes seed, seed+1, ...)")
     grasp.add_argument("--out", type=Path, default=None, help="file to write (default demos/bingrasp_N.npz)")
+    grasp.add_argument(
+        "--arm-drive", choices=("weld", "robosuite_osc"), default="weld",
+        help="the env's arm drive the demos are recorded (and must be replayed) with",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.kind == "bingrasp":
         from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
         out = args.out or dgql_envs.DEMOS_DIR / f"bingrasp_{args.episodes}.npz"
-        demo_set = record_demo_set(args.episodes, seed=args.seed)
+        demo_set = record_demo_set(args.episodes, seed=args.seed, arm_drive=args.arm_drive)
         path = save_demos(demo_set, out)
         tried = demo_set.extras["scenes_tried"]
         print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {path} ({tried} scenes tried)")

@@ -138,7 +138,9 @@ class DemoReplayCurriculum(CurriculumStages):
         if max_replay_attempts < 1:
             raise ValueError(f"max_replay_attempts must be >= 1, got {max_replay_attempts}")
         self.demos = load_demos(demos)
-        self.demos.check_compatible(env_id, env.action_space, env_kwargs, ignored_kwargs)
+        self.demos.check_compatible(
+            env_id, env.action_space, env_kwargs, ignored_kwargs, getattr(env.unwrapped, "dynamics_version", None)
+        )
         self.num_stages = default_num_stages(self.demos.lengths) if num_stages is None else num_stages
         validate_stage(0, self.num_stages)  # rejects a bad num_stages with a clear message
         self._stage = validate_stage(

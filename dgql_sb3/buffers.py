@@ -115,7 +115,7 @@ def demo_transitions(
     if isinstance(env.observation_space, spaces.Dict):
         env.close()
         raise ValueError("demo_transitions does not support Dict observation spaces yet")
-    demo_set.check_compatible(None, env.action_space)
+    demo_set.check_compatible(None, env.action_space, dynamics_version=getattr(env.unwrapped, "dynamics_version", None))
     base = env.unwrapped
     restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
     columns: dict[str, list[Any]] = {

@@ -52,13 +52,13 @@ DGQL/BinGraspState-v0: &bingrasp-state
   learning_rate: 0.0003
   buffer_size: 200000
   learning_starts: 1000
-  batch_size: 256
+  batch_size: 64
   gamma: 0.9
   tau: 0.005
   exploration_fraction: 0.2
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[64, 64])"
 
 # DGQL: QT-Opt + the noisy-replay curriculum (shipped demos loaded by the Replay id).
 DGQL/BinGraspReplay-v0:
@@ -69,10 +69,20 @@ DGQL/BinGraspReplay-v0:
         eval_freq: 5000
         n_eval_episodes: 10
 
+# The recommended DGQL loop on state observations (benchmarks/bench_dgql_loop.py, docs/bingrasp.md):
+# K = 15 stages (the shipped demos have 20-28 steps: about 1.7 demo steps per stage), start reuse
+# (32 pooled replay end states per stage, a quarter of resets replay afresh), evaluations every
+# 500 policy steps. CurriculumCallback's eval env is rebuilt from this id and kwargs (same reuse).
 DGQL/BinGraspStateReplay-v0:
   <<: *bingrasp-state
+  n_envs: 1
+  env_kwargs:
+    num_stages: 15
+    replay_noise: 0.05
+    start_pool_size: 32
+    fresh_replay_share: 0.25
   callback:
     - dgql_sb3.callbacks.CurriculumCallback:
         threshold: 0.8
-        eval_freq: 5000
+        eval_freq: 500
         n_eval_episodes: 10

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import warnings
@@ -50,7 +51,13 @@ def _tiny_demo_set(state_env: BinGraspEnv, seeds=(0, 1)) -> DemoSet:
     for seed in seeds:
         actions, rewards, success, initial_state = run_expert_episode(state_env, seed)
         demos.append(Demo(actions, rewards, success, seed, initial_state))
-    return DemoSet(DEMO_ENV_ID, {"time_limit": 100}, tuple(demos), dgql_envs.__version__)
+    return DemoSet(
+        DEMO_ENV_ID,
+        {"time_limit": 100, "arm_drive": state_env.arm_drive},
+        tuple(demos),
+        dgql_envs.__version__,
+        dynamics_version=state_env.dynamics_version,
+    )
 
 
 def _grip_path(env: BinGraspEnv, actions: np.ndarray) -> np.ndarray:
@@ -74,6 +81,7 @@ def test_import_does_not_load_robosuite():
 def test_registered_ids():
     assert set(BINGRASP_IDS) <= set(gym.registry)
     assert BinGraspEnv.DEMO_IGNORED_KWARGS == ("observation", "image_size", "render_detail", "time_limit")
+    assert "arm_drive" not in BinGraspEnv.DEMO_IGNORED_KWARGS  # the drive is the dynamics
 
 
 # -- API checks ---------------------------------------------------------------------------------------
@@ -179,6 +187,8 @@ def test_shipped_demo_sets_are_sound(name, state_env):
     assert demo_set.env_id == DEMO_ENV_ID and demo_set.success_rate == 1.0
     assert demo_set.extras["model_sha256"] == model_fingerprint(state_env)
     assert demo_set.demos[0].observations is None and demo_set.demos[0].initial_state is not None
+    assert demo_set.dynamics_version == state_env.dynamics_version == "bingrasp-weld-1"
+    assert demo_set.env_kwargs["arm_drive"] == "weld"
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -236,9 +246,13 @@ def test_stage_zero_starts_at_demo_scene_without_replay(demos_100):
 
 # -- expert -------------------------------------------------------------------------------------------------
 def test_expert_succeeds_on_a_few_scenes(state_env):
-    for seed in (1000, 1001, 1002):
+    # The rate over 200 scenes (>= 95%) is measured by benchmarks/bench_bingrasp.py; here 4 of 5 unseen scenes.
+    successes = 0
+    for seed in range(1000, 1005):
         actions, rewards, success, _ = run_expert_episode(state_env, seed)
-        assert success and rewards[-1] == 1.0 and actions[-1][5] > 0 and len(actions) < state_env.time_limit
+        assert rewards[-1] == float(success) and actions[-1][5] > 0 and len(actions) < state_env.time_limit
+        successes += success
+    assert successes >= 4
     with pytest.raises(RuntimeError, match="reset"):
         ScriptedGraspExpert(state_env).act()
 
@@ -259,12 +273,13 @@ def test_bad_demo_files_are_rejected(tmp_path: Path, state_env):
         tiny.env_kwargs,
         (Demo(tiny[0].actions, tiny[0].rewards, True, 0, tiny[0].initial_state[:10]),),
         dgql_envs.__version__,
+        dynamics_version=tiny.dynamics_version,
     )
     env = gym.make("DGQL/BinGraspState-v0", demos=wrong_state)
     with pytest.raises(ValueError, match="mjSTATE_INTEGRATION"):
         env.reset(seed=0)
     env.close()
-    relabelled = DemoSet("DGQL/BinGraspState-v0", tiny.env_kwargs, tiny.demos, dgql_envs.__version__)
+    relabelled = dataclasses.replace(tiny, env_id="DGQL/BinGraspState-v0")
     with pytest.raises(DemoMismatchError, match="recorded on 'DGQL/BinGraspState-v0'"):
         gym.make("DGQL/BinGraspState-v0", demos=relabelled)
 
@@ -286,3 +301,181 @@ def test_sb3_short_run_in_subprocesses(demos_100):
         assert vec_env.get_attr("curriculum_stage") == [9, 9]
     finally:
         vec_env.close()
+
+
+# -- the arm drive --------------------------------------------------------------------------------------------
+def _still(grip: float = -1.0) -> np.ndarray:
+    return np.array([0, 0, 0, 0, grip, -1], dtype=np.float32)
+
+
+def test_weld_drive_tracks_a_commanded_displacement_within_a_millimetre(state_env):
+    """One full action moves the target 3 cm; the grip point is there (within 1 mm) one step later."""
+    from dgql_envs.bingrasp.env import MAX_TRANSLATION
+
+    state_env.reset(seed=1)
+    start = state_env.grip_position
+    for action, displacement in (([1, 0, 0], [1, 0, 0]), ([0, 1, -1], [1, 1, -1]), ([-1, 0, 0], [0, 1, -1])):
+        state_env.step(np.array([*action, 0, -1, -1], dtype=np.float32))
+        state_env.step(_still())
+        expected = start + np.array(displacement) * MAX_TRANSLATION
+        np.testing.assert_allclose(state_env.target_position, expected, atol=1e-9)
+        assert np.max(np.abs(state_env.grip_position - expected)) < 1e-3
+    # Holding still, the grip point stays on target (no drift through gravity or the null space).
+    for _ in range(30):
+        state_env.step(_still())
+    assert np.max(np.abs(state_env.grip_position - expected)) < 1e-3
+
+
+def test_weld_drive_limits_lead_workspace_and_yaw(state_env):
+    from dgql_envs.bingrasp.env import MAX_LEAD, WORKSPACE_LOW, YAW_LIMIT
+
+    state_env.reset(seed=2)
+    # The target cannot run ahead of the grip point by more than MAX_LEAD, nor leave the workspace.
+    for _ in range(60):
+        state_env.step(np.array([0, 0, -1, 0, -1, -1], dtype=np.float32))
+        assert np.all(np.abs(state_env.target_position - state_env.grip_position) <= MAX_LEAD + 1e-9)
+    assert state_env.target_position[2] == pytest.approx(WORKSPACE_LOW[2])
+    assert state_env.grip_position[2] > WORKSPACE_LOW[2] - 2e-3  # fingertips stay off the bin floor
+    for sign in (1, -1):
+        for _ in range(30):
+            state_env.step(np.array([0, 0, 0, sign, -1, -1], dtype=np.float32))
+        assert state_env.target_yaw == pytest.approx(sign * YAW_LIMIT)
+        assert abs(state_env.grip_yaw - sign * YAW_LIMIT) < 0.01
+
+
+def test_gripper_closes_and_opens(state_env):
+    state_env.reset(seed=3)
+    for _ in range(5):
+        state_env.step(_still(grip=-1.0))
+    assert state_env.finger_opening > 0.075  # open
+    for _ in range(8):
+        obs, *_ = state_env.step(_still(grip=1.0))
+    assert state_env.finger_opening < 0.005 and obs[7] == 1.0  # closed on nothing; command in the observation
+    for _ in range(8):
+        obs, *_ = state_env.step(_still(grip=-1.0))
+    assert state_env.finger_opening > 0.075 and obs[7] == -1.0
+
+
+def test_mid_episode_capture_restores_exactly_across_instances(state_env):
+    """With the weld drive MuJoCo's state is the env's whole state: capture and restore at any step."""
+    rng = np.random.default_rng(3)
+    actions = rng.uniform(-1, 1, size=(20, 6))
+    actions[:, 5] = -1
+    state_env.reset(seed=8)
+    _grip_path(state_env, actions[:7])
+    middle = state_env.capture_state()
+    observation = state_env.observe()[0]
+    reference = _grip_path(state_env, actions[7:])
+    other = BinGraspEnv(observation="state")
+    try:
+        other.reset(seed=1)
+        _grip_path(other, actions[:3])
+        other.restore_state(middle)
+        np.testing.assert_array_equal(other.observe()[0], observation)
+        np.testing.assert_array_equal(_grip_path(other, actions[7:]), reference)
+    finally:
+        other.close()
+
+
+def test_robosuite_controller_path_stays_selectable():
+    env = BinGraspEnv(observation="state", arm_drive="robosuite_osc")
+    try:
+        assert env.dynamics_version == "bingrasp-robosuite-osc-1"
+        actions, rewards, success, _ = run_expert_episode(env, 1000)
+        assert success and rewards[-1] == 1.0
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="arm_drive must be one of"):
+        BinGraspEnv(arm_drive="teleport")
+
+
+def test_a_physics_fault_ends_the_episode_cleanly(state_env):
+    """MuJoCo's silent auto-reset is off: a blow-up truncates the episode; nothing after it looks normal."""
+    obs, _ = state_env.reset(seed=4)
+    state_env.step(_still())
+    before, time_before = state_env.observe()[0], state_env._data.time
+    state_env._data.qvel[-3:] = 1e30  # a huge angular velocity of the last object
+    obs, reward, terminated, truncated, info = state_env.step(_still())
+    assert (reward, terminated, truncated, info["sim_unstable"], info["is_success"]) == (0.0, False, True, True, False)
+    np.testing.assert_array_equal(obs, before)  # the last good observation, finite, not a teleported scene
+    assert state_env._data.time > time_before  # MuJoCo did not rewind the clock (no silent reset)
+    with pytest.raises(RuntimeError, match="unstable.*reset"):
+        state_env.step(_still())
+    with pytest.raises(RuntimeError, match="unstable"):
+        state_env.replay_step(_still())
+    obs, info = state_env.reset(seed=4)
+    assert info["sim_unstable"] is False and np.all(np.isfinite(obs))
+    obs, reward, terminated, truncated, info = state_env.step(_still())
+    assert (terminated, truncated, info["sim_unstable"]) == (False, False, False)
+    clean = BinGraspEnv(observation="state")
+    try:
+        clean.reset(seed=4)
+        np.testing.assert_array_equal(clean.step(_still())[0], obs)  # the reset after the fault is a true reset
+    finally:
+        clean.close()
+
+
+def test_demos_of_other_dynamics_are_refused(state_env):
+    tiny = _tiny_demo_set(state_env, seeds=(0,))
+    other = dataclasses.replace(tiny, dynamics_version="bingrasp-robosuite-osc-1")
+    with pytest.raises(DemoMismatchError, match="'bingrasp-robosuite-osc-1'.*'bingrasp-weld-1'"):
+        gym.make("DGQL/BinGraspState-v0", demos=other)
+    unversioned = dataclasses.replace(tiny, dynamics_version=None)
+    with pytest.raises(DemoMismatchError, match="no dynamics version.*'bingrasp-weld-1'"):
+        gym.make("DGQL/BinGraspState-v0", demos=unversioned)
+    with pytest.raises(DemoMismatchError, match="dynamics 'bingrasp-weld-1'.*'bingrasp-robosuite-osc-1'"):
+        gym.make("DGQL/BinGraspState-v0", demos=tiny, arm_drive="robosuite_osc")
+    gym.make("DGQL/BinGraspState-v0", demos=tiny).close()
+
+
+def test_start_reuse_restores_replay_end_states_exactly_with_one_frame_per_reset(demos_100, monkeypatch):
+    env = gym.make(
+        "DGQL/BinGraspReplay-v0", image_size=48, replay_noise=0.05, start_pool_size=3, fresh_replay_share=0.0
+    )
+    base = env.unwrapped
+    renders, ends = [], []
+    original = base._draw
+    monkeypatch.setattr(base, "_draw", lambda size: renders.append(size) or original(size))
+    try:
+        env.reset(seed=0)
+        for _ in range(6):
+            obs, info = env.reset()
+            ends.append((info["restored_start"], base.capture_state(), obs))
+        assert renders == [48] * 7  # one frame per reset, replayed or restored
+        assert [restored for restored, *_ in ends] == [False, False, True, True, True, True]
+        pool = [start.state for start in env.get_wrapper_attr("start_pool")._starts]
+        for _, state, _ in ends[2:]:
+            assert any(np.array_equal(state, pooled) for pooled in pool)
+        assert env.get_wrapper_attr("total_restored_starts") == 4
+    finally:
+        env.close()
+
+
+def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_reuse(tmp_path):
+    """QT-Opt on 2 SubprocVecEnv workers (forkserver), start reuse on, the callback moves the stage."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from dgql_sb3 import CurriculumCallback, QTOpt
+
+    # K = 30 > every demo's length: the top stages replay up to the lift, and with time_limit=1 the
+    # one policy step decides success, so an untrained policy passes them (the test is the plumbing).
+    kwargs = dict(num_stages=30, time_limit=1, start_pool_size=4, fresh_replay_share=0.25)
+    vec = make_vec_env(
+        dgql_envs.EnvMaker("DGQL/BinGraspStateReplay-v0", **kwargs), n_envs=2, seed=0,
+        vec_env_cls=SubprocVecEnv, vec_env_kwargs={"start_method": "forkserver"},
+    )  # fmt: skip
+    try:
+        model = QTOpt("MlpPolicy", vec, learning_starts=16, batch_size=16, policy_kwargs={"net_arch": [8]}, seed=0)
+        model.set_logger(configure(str(tmp_path), ["csv"]))
+        callback = CurriculumCallback(threshold=0.5, eval_freq=10, n_eval_episodes=4)
+        model.learn(80, callback=callback)
+        assert callback.stage < 29, [(r.evaluated_stage, r.success) for r in callback.history]
+        assert vec.get_attr("curriculum_stage") == [callback.stage] * 2
+        assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
+        assert callback.restored_starts() == sum(vec.get_attr("total_restored_starts")) > 0
+        log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+        assert "curriculum/restored_starts" in log
+    finally:
+        vec.close()

@@ -85,6 +85,25 @@ def test_cnn_policy_computes_image_features_once_per_state() -> None:
     assert calls == [8, 8], "one CNN pass for s' (target) and one for s (online) per gradient step"
 
 
+def test_cem_evaluates_the_state_part_of_the_first_layer_once_per_state() -> None:
+    """The target's CEM (64 samples x 2 iterations per state) runs only the action part per sample."""
+    model = _point_qtopt()
+    model.learn(150)
+    state_rows: list[int] = []
+    action_rows: list[int] = []
+    for head in model.q_net_target.heads:
+        head.state_layer.register_forward_hook(lambda module, inputs, output: state_rows.append(inputs[0].shape[0]))
+        head.action_layer.register_forward_hook(
+            lambda module, inputs, output: action_rows.append(int(np.prod(inputs[0].shape[:-1])))
+        )
+    batch = 32
+    model.td_target(model.replay_buffer.sample(batch))
+    policy = model.policy
+    assert state_rows == [batch] * model.q_net_target.n_critics  # once per state and head
+    cem = [batch * policy.cem_samples] * policy.cem_iterations
+    assert action_rows == [*cem, batch, batch]  # CEM on head 0, then every head at the argmax
+
+
 def test_rejects_discrete_actions_and_bad_arguments() -> None:
     with pytest.raises(ValueError, match="Box"):
         QTOpt("MlpPolicy", gym.make("DGQL/LineGrid-v0"))

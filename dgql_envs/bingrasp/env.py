@@ -14,11 +14,13 @@ from dgql_envs.bingrasp.task import (
     BIN_FLOOR_TOP_Z,
     BIN_INNER_HALF,
     CAMERA_NAME,
+    HAND_TARGET_BODY,
+    HAND_WELD,
     OBJECT_SPECS,
     BinGraspTask,
 )
 
-#: Steps per episode: 2.5 times the scripted expert's median episode (40 steps).
+#: Steps per episode: 4 times the scripted expert's median episode (25 steps; 40 with robosuite's OSC).
 DEFAULT_TIME_LIMIT = 100
 #: Per unit of action: the largest gripper displacement (m) and yaw change (rad) of one step.
 MAX_TRANSLATION = 0.03
@@ -35,6 +37,25 @@ WORKSPACE_HIGH = np.array([max(x for x, _ in BIN_CENTERS_XY) + BIN_INNER_HALF, 0
 TOP_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 #: Mujoco state parts stored as a demo's ``initial_state``: everything ``mj_step`` reads.
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+#: How the arm follows the grip target (see ``docs/bingrasp.md``): ``"weld"`` (default) drives a mocap
+#: body welded to the grip point, all inside MuJoCo; ``"robosuite_osc"`` is robosuite's
+#: operational-space controller run in Python at every physics substep (kept for comparison).
+ARM_DRIVES = ("weld", "robosuite_osc")
+#: The dynamics each drive gives, recorded in every demo set made with it: a set made with other
+#: dynamics is refused (it would replay somewhere else).
+DYNAMICS_VERSIONS = {"weld": "bingrasp-weld-1", "robosuite_osc": "bingrasp-robosuite-osc-1"}
+#: Weld drive: stiffness (N m/rad) pulling the arm's joints towards the home pose. The weld fixes
+#: the hand's six degrees of freedom; this only settles the seventh (the elbow), so the arm does
+#: not drift through its null space.
+ARM_POSTURE_STIFFNESS = 2.0
+ARM_JOINT_DAMPING = 2.0
+#: Finger position-servo targets (m) of the Panda gripper: open and closed.
+FINGERS_OPEN = np.array([0.04, -0.04])
+FINGERS_CLOSED = np.array([0.0, 0.0])
+#: ``userdata`` layout: the drive's target grip position (3), target yaw (1), grip command (1; 0
+#: right after a reset, then +1 closed / -1 open).
+_TARGET_POS, _TARGET_YAW, _GRIP_COMMAND = slice(0, 3), 3, 4
+_BAD_ACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
 _ROBOT_RGBA = np.array([0.92, 0.92, 0.92, 1.0])
 _GRIPPER_RGBA = np.array([0.25, 0.25, 0.28, 1.0])
@@ -74,8 +95,9 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     primitive objects of varied shape, size and colour (see
     :data:`dgql_envs.bingrasp.task.OBJECT_SPECS`) lie upright in the bins, each in a bin drawn at
     random, at a random spot and yaw. The task (paper A.1.2) is to hold any object above the
-    bins when the episode ends. The arm is driven by robosuite's operational-space controller at
-    20 Hz (25 physics steps of 2 ms per env step); the gripper stays pointing down.
+    bins when the episode ends. The policy acts at 20 Hz (25 physics steps of 2 ms per env step);
+    the arm follows a grip target that the actions move (``arm_drive``, below); the gripper stays
+    pointing down.
 
     ## Action Space
     ``Box(-1, 1, (6,), float32)``: ``[dx, dy, dz, dyaw, grip, terminate]``.
@@ -83,10 +105,10 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``dx, dy, dz``: gripper displacement, ``0.03`` m per unit, as a target relative to the
       current grip point, in the world frame (x away from the robot, z up). Targets are clipped to
       a box above the bins (fingertips cannot be driven through the bin floor).
-    * ``dyaw``: rotation about the vertical, ``0.25`` rad per unit; the yaw target stays in
+    * ``dyaw``: rotation about the vertical, ``0.2`` rad per unit; the yaw target stays in
       ``[-pi/2, pi/2]``.
-    * ``grip``: ``> 0`` closes the gripper, ``<= 0`` opens it (robosuite ramps the finger command
-      over ~5 steps).
+    * ``grip``: ``> 0`` closes the gripper, ``<= 0`` opens it (position servos on the fingers; they
+      close in about six steps).
     * ``terminate``: ``> 0`` ends the episode now (no motion is applied that step); ``<= 0`` continues.
 
     The discrete commands are read by sign so that SB3's Gaussian and CEM policies can emit them.
@@ -99,7 +121,8 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ``observation="state"`` (``DGQL/BinGraspState-v0``): ``Box(-inf, inf, (50,), float32)``: grip
     point position (3), ``sin``/``cos`` of the gripper yaw (2), finger joint positions (2), the
-    gripper's ramped command (1), then per object its position (3) and quaternion ``w, x, y, z`` (4).
+    gripper command (1: 0 after a reset, then +1 closed / -1 open), then per object its position (3)
+    and quaternion ``w, x, y, z`` (4).
 
     ## Starting State
     The arm at robosuite's Panda home pose (gaussian joint noise, std 0.02 rad) with the gripper
@@ -115,10 +138,14 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     ``terminated`` on the terminate command. ``truncated`` after ``time_limit`` steps (the env
     counts them itself so that the final reward can be given; replayed demo steps do not count).
     Registered ids have no extra ``TimeLimit``; use ``time_limit=`` to change the horizon.
+    ``truncated`` also when the physics goes unstable (``info["sim_unstable"]``): MuJoCo's silent
+    reset of the state is switched off (``mjDSBL_AUTORESET``), the step that blew up returns the
+    last good observation with reward 0, and stepping again raises until the next reset.
 
     ## Info
     ``is_success`` (bool): an object is lifted above the bins now; at every reset and step, so at
-    every episode end. ``num_lifted`` (int): how many are.
+    every episode end. ``num_lifted`` (int): how many are. ``sim_unstable`` (bool): the physics
+    went unstable in this step (see Episode End).
 
     ## Arguments
     * ``observation``: ``"image"`` or ``"state"``.
@@ -126,15 +153,22 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``render_detail``: ``"collision"`` or ``"visual"`` (see above).
     * ``time_limit``: steps per episode (default 100; the scripted expert needs about 40).
     * ``render_mode``: ``"rgb_array"``: :meth:`render` returns the camera image at 256 px.
+    * ``arm_drive``: ``"weld"`` (default): the grip target is a mocap body welded to the gripper;
+      MuJoCo's constraint solver moves the hand, gravity compensation and a soft spring to the
+      home pose hold the rest of the arm, so a step is 25 ``mj_step`` in C with no Python per
+      substep (about 1.1x the raw physics time). ``"robosuite_osc"``: robosuite's OSC_POSE
+      controller run in Python at every substep (about 4x), kept for comparison. Each gives
+      other dynamics: a demo set records its ``dynamics_version`` and replays only with it.
 
     The registered ids also take ``demos``, ``curriculum_stage``, ``num_stages`` and
     ``replay_noise`` (see :class:`dgql_envs.wrappers.DemoReplayCurriculum`). Replay is exact and
-    renders nothing: :meth:`restore_state` sets the full MuJoCo integration state and rebuilds
-    robosuite's controller state; :meth:`replay_step` runs physics and controller only. Starting
+    renders nothing: :meth:`restore_state` sets the full MuJoCo integration state (with the weld
+    drive that is the env's whole state, at any step); :meth:`replay_step` runs physics only. Starting
     from the demo scenes without any replay (paper Figure 2c) is ``curriculum_stage=0``.
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version (robosuite's OSC, dynamics ``bingrasp-robosuite-osc-1`` without a tag);
+      then the weld drive as default (dynamics ``bingrasp-weld-1``), demo sets re-recorded.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -150,6 +184,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         render_detail: str = "collision",
         time_limit: int = DEFAULT_TIME_LIMIT,
         render_mode: str | None = None,
+        arm_drive: str = "weld",
     ) -> None:
         if observation not in _OBSERVATIONS:
             raise ValueError(f"observation must be one of {_OBSERVATIONS}, got {observation!r}")
@@ -159,6 +194,8 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"image_size must be an integer in [8, 640], got {image_size!r}")
         if isinstance(time_limit, bool) or not isinstance(time_limit, (int, np.integer)) or time_limit < 1:
             raise ValueError(f"time_limit must be an integer >= 1, got {time_limit!r}")
+        if arm_drive not in ARM_DRIVES:
+            raise ValueError(f"arm_drive must be one of {ARM_DRIVES}, got {arm_drive!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.observation_type = observation
@@ -166,6 +203,8 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_detail = render_detail
         self.time_limit = int(time_limit)
         self.render_mode = render_mode
+        self.arm_drive = arm_drive
+        self.dynamics_version = DYNAMICS_VERSIONS[arm_drive]
 
         self.task = BinGraspTask()
         self._sim = self.task.sim
@@ -176,6 +215,18 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         self._gripper = self._robot.gripper["right"]
         self._finger_qpos = np.array(self._robot._ref_gripper_joint_pos_indexes["right"])
         self._substeps = int(round(self.task.control_timestep / self.task.model_timestep))
+        driven_joint = self._model.actuator_trnid[:, 0]
+        arm_joints = [self._model.joint(name).id for name in self._robot.robot_joints]
+        finger_joints = [self._model.joint(name).id for name in self._gripper.joints]
+        self._arm_ctrl = np.flatnonzero(np.isin(driven_joint, arm_joints))
+        self._finger_ctrl = np.flatnonzero(np.isin(driven_joint, finger_joints))
+        self._hand_target = int(self._model.body_mocapid[self._model.body(HAND_TARGET_BODY).id])
+        self._configure_drive()
+        # On an instability MuJoCo would silently reset mjData mid-episode; keep the bad state instead,
+        # so that the step detects it and ends the episode (see replay_step).
+        self._model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        self._unstable = False
+        self._last_observation: np.ndarray | None = None
         self._colour_collision_geoms()
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
@@ -195,13 +246,17 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         self._elapsed_steps = 0
 
     # -- set-up -----------------------------------------------------------------------------------
-    def _robot_geom_mask(self) -> np.ndarray:
-        """Geoms of the robot's kinematic tree: mount, arm and gripper."""
+    def _robot_body_mask(self) -> np.ndarray:
+        """Bodies of the robot's kinematic tree: arm and gripper."""
         root = self._model.body(self._robot.robot_model.root_body).id
         in_robot = np.zeros(self._model.nbody, dtype=bool)
         for body in range(self._model.nbody):  # parents come before children in MuJoCo's body order
             in_robot[body] = body == root or (body > 0 and in_robot[self._model.body_parentid[body]])
-        return in_robot[self._model.geom_bodyid]
+        return in_robot
+
+    def _robot_geom_mask(self) -> np.ndarray:
+        """Geoms of the robot's kinematic tree."""
+        return self._robot_body_mask()[self._model.geom_bodyid]
 
     def _colour_collision_geoms(self) -> None:
         """Give collision geoms (the fast renderer's scene) flat colours: arm, gripper, objects."""
@@ -217,6 +272,22 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             mask = (model.geom_bodyid == body_id) & group0
             model.geom_matid[mask] = -1
             model.geom_rgba[mask] = spec.rgba
+
+    def _configure_drive(self) -> None:
+        """Set the model up for the arm drive: the weld on or off, gravity compensation, posture spring."""
+        model = self._model
+        weld = model.equality(HAND_WELD).id
+        arm_joints = np.array([model.joint(name).id for name in self._robot.robot_joints])
+        if self.arm_drive == "weld":
+            model.eq_active0[weld] = 1
+            # The weld carries the hand; gravity compensation and a soft spring to the home pose carry
+            # the links between base and hand, all computed inside mj_step.
+            model.body_gravcomp[self._robot_body_mask()] = 1.0
+            model.jnt_stiffness[arm_joints] = ARM_POSTURE_STIFFNESS
+            model.qpos_spring[model.jnt_qposadr[arm_joints]] = self._robot.init_qpos
+            model.dof_damping[model.jnt_dofadr[arm_joints]] = ARM_JOINT_DAMPING
+        else:
+            model.eq_active0[weld] = 0
 
     def _hide_robot_collision_geoms(self) -> None:
         model = self._model
@@ -235,8 +306,13 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self.action_space.shape or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be 6 finite numbers [dx, dy, dz, dyaw, grip, terminate], got {action!r}")
-        terminated, _ = self.replay_step(action)
+        terminated, unstable = self.replay_step(action)
         self._elapsed_steps += 1
+        if unstable:
+            # The state is garbage: end the episode on the last good observation, with no reward.
+            assert self._last_observation is not None
+            info = {"is_success": False, "num_lifted": 0, "sim_unstable": True}
+            return self._last_observation, 0.0, False, True, info
         truncated = not terminated and self._elapsed_steps >= self.time_limit
         obs, info = self.observe()
         reward = float(info["is_success"]) if terminated or truncated else 0.0
@@ -260,42 +336,113 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         # robosuite draws robot noise and placements from task.rng; make that our seeded generator.
         self.task.rng = self.np_random
         self.task.reset()
-        self._sync_controllers()
+        self._aim_drive_at_grip()
+        if self.arm_drive == "robosuite_osc":
+            self._sync_controllers()
+        self._clear_fault()
         self._elapsed_steps = 0
 
     def replay_step(self, action: np.ndarray) -> tuple[bool, bool]:
-        """One control step of physics and controller, no observation; returns ``(terminated, False)``."""
+        """One control step of physics and arm drive, no observation.
+
+        Returns ``(terminated, unstable)``: ``unstable`` is True when the physics went unstable during
+        the step (then the state is not valid and the episode must end; :meth:`step` truncates it
+        with ``info["sim_unstable"]``). Further steps raise until the next reset or restore.
+        """
+        if self._unstable:
+            raise RuntimeError("the simulation went unstable in this episode; call reset() before stepping")
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         if action[5] > 0:
             return True, False
-        # The target moves from the previous target (kept by robosuite's controller, reset to the
-        # grip point on reset and restore), not from the achieved pose: re-anchoring on the achieved
-        # pose lets gravity and tracking lag accumulate into drift. The target may lead the grip
-        # point by at most MAX_LEAD / MAX_YAW_LEAD: larger errors saturate the joint torques, and a
-        # saturated OSC swings the arm (a fast yaw turn would spin the forearm instead of the wrist).
-        controller = self._robot.part_controllers["right"]
+        if self.arm_drive == "weld":
+            self._weld_step(action)
+        else:
+            self._robosuite_osc_step(action)
+        # mj_step leaves the kinematics of the state before its last integration; bring positions up
+        # to date, so that observations, the next action's target and a restored copy of this state
+        # all read the same numbers (mj_step recomputes them from qpos anyway: dynamics unchanged).
+        mujoco.mj_kinematics(self._model, self._data)
+        self._unstable = self._physics_fault()
+        return False, self._unstable
+
+    def _next_target(self, action: np.ndarray, goal_pos: np.ndarray, goal_yaw: float) -> tuple[np.ndarray, float]:
+        """The drive's next grip target (position, yaw) after a displacement action from the current one."""
+        # The target moves from the previous target, not from the achieved pose: re-anchoring on the
+        # achieved pose lets gravity and tracking lag accumulate into drift. The target may lead the
+        # grip point by at most MAX_LEAD / MAX_YAW_LEAD, so that a large action cannot yank the arm.
         position = self._data.site_xpos[self._grip_site]
-        target = np.clip(controller.goal_pos + action[:3] * MAX_TRANSLATION, position - MAX_LEAD, position + MAX_LEAD)
+        target = np.clip(goal_pos + action[:3] * MAX_TRANSLATION, position - MAX_LEAD, position + MAX_LEAD)
         target = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
         yaw = grasp_yaw(self._data.site_xmat[self._grip_site].reshape(3, 3))
-        target_yaw = grasp_yaw(controller.goal_ori) + action[3] * MAX_YAW
+        target_yaw = goal_yaw + action[3] * MAX_YAW
         target_yaw = float(np.clip(target_yaw, max(yaw - MAX_YAW_LEAD, -YAW_LIMIT), min(yaw + MAX_YAW_LEAD, YAW_LIMIT)))
+        return target, target_yaw
+
+    def _weld_step(self, action: np.ndarray) -> None:
+        """The default drive: move the welded mocap target, set the finger servos, run the substeps in C."""
+        data = self._data
+        userdata = data.userdata
+        target, target_yaw = self._next_target(action, userdata[_TARGET_POS], float(userdata[_TARGET_YAW]))
+        grip = 1.0 if action[4] > 0 else -1.0
+        userdata[_TARGET_POS], userdata[_TARGET_YAW], userdata[_GRIP_COMMAND] = target, target_yaw, grip
+        data.mocap_pos[self._hand_target] = target
+        mujoco.mju_mat2Quat(data.mocap_quat[self._hand_target], (yaw_rotation(target_yaw) @ TOP_DOWN).ravel())
+        data.ctrl[self._finger_ctrl] = FINGERS_CLOSED if grip > 0 else FINGERS_OPEN
+        mujoco.mj_step(self._model, data, nstep=self._substeps)
+
+    def _robosuite_osc_step(self, action: np.ndarray) -> None:
+        """robosuite's OSC_POSE and gripper controllers in Python at every substep (the slow reference)."""
+        # A saturated OSC swings the arm (a fast yaw turn would spin the forearm instead of the wrist):
+        # hence the lead limits of _next_target.
+        controller = self._robot.part_controllers["right"]
+        target, target_yaw = self._next_target(action, controller.goal_pos, grasp_yaw(controller.goal_ori))
+        grip = 1.0 if action[4] > 0 else -1.0
         orientation = rotation_vector(yaw_rotation(target_yaw) @ TOP_DOWN)
-        command = np.concatenate([target, orientation, [1.0 if action[4] > 0 else -1.0]])
+        command = np.concatenate([target, orientation, [grip]])
         model, data, robot = self._model, self._data, self._robot
         for substep in range(self._substeps):
             mujoco.mj_step1(model, data)
             robot.control(command, policy_step=substep == 0)
             mujoco.mj_step2(model, data)
-        return False, False
+        data.userdata[_TARGET_POS], data.userdata[_TARGET_YAW], data.userdata[_GRIP_COMMAND] = target, target_yaw, grip
+
+    def _physics_fault(self) -> bool:
+        """Whether the physics went unstable (MuJoCo's bad-acceleration warning, or a non-finite state)."""
+        data = self._data
+        return bool(
+            data.warning[_BAD_ACC].number > 0
+            or not np.isfinite(data.qpos).all()
+            or not np.isfinite(data.qvel).all()
+        )
+
+    def _clear_fault(self) -> None:
+        for warning in self._data.warning:
+            warning.number = 0
+        self._unstable = False
+
+    def _aim_drive_at_grip(self) -> None:
+        """Point the drive's target at the grip point as it is (after a reset: no jump on the first step)."""
+        data = self._data
+        position = data.site_xpos[self._grip_site]
+        orientation = data.site_xmat[self._grip_site]
+        data.userdata[_TARGET_POS] = position
+        data.userdata[_TARGET_YAW] = grasp_yaw(orientation.reshape(3, 3))
+        data.userdata[_GRIP_COMMAND] = 0.0
+        data.mocap_pos[self._hand_target] = position
+        mujoco.mju_mat2Quat(data.mocap_quat[self._hand_target], orientation)
+        data.ctrl[self._arm_ctrl] = 0.0
+        data.ctrl[self._finger_ctrl] = FINGERS_OPEN
 
     def observe(self) -> tuple[np.ndarray, dict[str, Any]]:
         """The observation and info of the current state."""
         lifted = self.task.lifted_objects()
-        info = {"is_success": bool(lifted.any()), "num_lifted": int(lifted.sum())}
+        info = {"is_success": bool(lifted.any()), "num_lifted": int(lifted.sum()), "sim_unstable": False}
         if self.observation_type == "image":
-            return self._render_camera(self.image_size), info
-        return self.state_vector(), info
+            observation = self._render_camera(self.image_size)
+        else:
+            observation = self.state_vector()
+        self._last_observation = observation
+        return observation, info
 
     def capture_state(self) -> np.ndarray:
         """The exact MuJoCo state (:data:`STATE_SPEC`) as a flat float64 vector."""
@@ -304,11 +451,14 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         return state
 
     def restore_state(self, state: np.ndarray) -> None:
-        """Set a state from :meth:`capture_state` taken right after a reset, exactly.
+        """Set a state from :meth:`capture_state`, exactly.
 
-        robosuite keeps state outside MuJoCo: the controllers (nullspace target = the joints when
-        they were built, goals) and the gripper's ramped command. They are rebuilt here as
-        ``reset()`` builds them. The env has no observables, so there are no sampling timers.
+        With the weld drive MuJoCo's state is the env's whole state (the drive's targets live in
+        ``userdata``), so a state captured at any step restores exactly. With ``robosuite_osc``
+        robosuite keeps state outside MuJoCo (controller goals, nullspace target, the gripper's
+        ramped command): they are rebuilt here as ``reset()`` builds them, which is exact for a state
+        captured right after a reset and within float rounding of the goals for a later one.
+        The env has no observables, so there are no sampling timers.
         """
         state = np.asarray(state, dtype=np.float64)
         expected = mujoco.mj_stateSize(self._model, STATE_SPEC)
@@ -319,10 +469,18 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         mujoco.mj_setState(self._model, self._data, state, STATE_SPEC)
         mujoco.mj_forward(self._model, self._data)
-        self._robot._load_controller()
-        self._gripper.current_action = np.zeros(self._gripper.dof)
-        self._sync_controllers()
+        self._clear_fault()
         self._elapsed_steps = 0
+        if self.arm_drive == "robosuite_osc":
+            self._robot._load_controller()
+            self._gripper.current_action = np.zeros(self._gripper.dof)
+            self._sync_controllers()
+            grip = float(self._data.userdata[_GRIP_COMMAND])
+            if grip != 0.0:  # captured after a step: aim robosuite's controllers at the drive's targets
+                controller = self._robot.part_controllers["right"]
+                controller.goal_pos = np.array(self._data.userdata[_TARGET_POS])
+                controller.goal_ori = yaw_rotation(float(self._data.userdata[_TARGET_YAW])) @ TOP_DOWN
+                self._gripper.current_action = np.array([-grip, grip])
 
     def _sync_controllers(self) -> None:
         """Recompute the controllers' cached kinematics from the current state and aim them at it.
@@ -346,7 +504,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             data.site_xpos[self._grip_site],
             [np.sin(yaw), np.cos(yaw)],
             data.qpos[self._finger_qpos],
-            np.atleast_1d(self._gripper.current_action)[-1:],  # (1,) after a reset, (2,) after a step
+            data.userdata[_GRIP_COMMAND : _GRIP_COMMAND + 1],
         ]
         for body_id in self.task.object_body_ids:
             parts.append(data.xpos[body_id])
@@ -378,12 +536,12 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def target_position(self) -> np.ndarray:
         """Where the arm controller is driving the grip point (moved by the displacement actions)."""
-        return np.array(self._robot.part_controllers["right"].goal_pos)
+        return np.array(self._data.userdata[_TARGET_POS])
 
     @property
     def target_yaw(self) -> float:
         """The yaw the arm controller is turning the gripper to."""
-        return grasp_yaw(self._robot.part_controllers["right"].goal_ori)
+        return float(self._data.userdata[_TARGET_YAW])
 
     @property
     def finger_opening(self) -> float:

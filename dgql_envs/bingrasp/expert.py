@@ -208,7 +208,11 @@ def model_fingerprint(env: BinGraspEnv) -> str:
 
 
 def record_demo_set(
-    num_demos: int, seed: int = 0, progress: bool = True, time_limit: int = DEFAULT_TIME_LIMIT
+    num_demos: int,
+    seed: int = 0,
+    progress: bool = True,
+    time_limit: int = DEFAULT_TIME_LIMIT,
+    arm_drive: str = "weld",
 ) -> DemoSet:
     """Expert demos of ``DGQL/BinGrasp-v0`` from scenes ``seed, seed + 1, ...``, successes only.
 
@@ -225,7 +229,7 @@ def record_demo_set(
 
     if num_demos < 1:
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
-    env = BinGraspEnv(observation="state", time_limit=time_limit)
+    env = BinGraspEnv(observation="state", time_limit=time_limit, arm_drive=arm_drive)
     demos: list[Demo] = []
     tried = 0
     with tqdm(total=num_demos, desc="BinGrasp expert demos", unit="demo", disable=not progress) as bar:
@@ -257,8 +261,9 @@ def record_demo_set(
     env.close()
     return DemoSet(
         env_id=DEMO_ENV_ID,
-        env_kwargs={"time_limit": time_limit},
+        env_kwargs={"time_limit": time_limit, "arm_drive": arm_drive},
         demos=tuple(demos),
         package_version=dgql_envs.__version__,
         extras=extras,
+        dynamics_version=env.dynamics_version,
     )

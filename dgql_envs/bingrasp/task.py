@@ -41,6 +41,15 @@ LIFT_HEIGHT = BIN_WALL_HEIGHT + 0.05
 #: ...and lies over the bins' footprint (xy, with this margin outside the outer walls).
 _FOOTPRINT_MARGIN = 0.02
 
+#: The default arm drive (see ``docs/bingrasp.md``): a mocap body welded to the gripper body whose
+#: origin is the grip site, the weld's stiffness (MuJoCo ``solref``: time constant, damping ratio),
+#: and how many ``userdata`` slots the env keeps its drive's targets in.
+HAND_TARGET_BODY = "grip_target"
+HAND_WELD = "grip_weld"
+GRIP_BODY = "gripper0_right_eef"
+HAND_WELD_SOLREF = "0.01 1"
+USERDATA_SIZE = 5
+
 #: The over-the-shoulder camera: high above the robot's left shoulder, looking down at the bins.
 CAMERA_NAME = "overshoulder"
 CAMERA_POS = (-0.55, 0.75, 1.9)
@@ -238,7 +247,32 @@ class BinGraspTask(ManipulationEnv):
         quality.set("offsamples", "0")
         for material in root.iter("material"):
             material.set("reflectance", "0")
+        self._add_hand_weld(root)
         return ET.tostring(root, encoding="unicode")
+
+    @staticmethod
+    def _add_hand_weld(root: ET.Element) -> None:
+        """A mocap body welded to the grip point (the default arm drive), and room for the drive's state.
+
+        The weld's frame is the grip site's (the site sits at the origin of ``GRIP_BODY``), so the
+        mocap pose *is* the commanded grip pose. ``userdata`` holds the drive's targets, so that
+        MuJoCo's own state (``mjSTATE_INTEGRATION`` includes ``userdata``, ``mocap_*`` and ``ctrl``)
+        is the whole state of the env: capture and restore are exact at any step.
+        """
+        worldbody = root.find("worldbody")
+        assert worldbody is not None
+        ET.SubElement(worldbody, "body", name=HAND_TARGET_BODY, mocap="true", pos="0 0 1.2")
+        equality = root.find("equality")
+        if equality is None:
+            equality = ET.SubElement(root, "equality")
+        ET.SubElement(
+            equality, "weld", name=HAND_WELD, body1=HAND_TARGET_BODY, body2=GRIP_BODY,
+            relpose="0 0 0 1 0 0 0", solref=HAND_WELD_SOLREF, solimp="0.95 0.99 0.001",
+        )  # fmt: skip
+        size = root.find("size")
+        if size is None:
+            size = ET.SubElement(root, "size")
+        size.set("nuserdata", str(USERDATA_SIZE))
 
     def _setup_references(self) -> None:
         super()._setup_references()
