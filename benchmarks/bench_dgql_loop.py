@@ -57,7 +57,7 @@ class Args:
     physics_steps: int = 300  # control steps timed per drive
     policy_steps: int = 600  # timed policy steps per loop measurement (after the warm-up)
     warmup: int = 100  # random steps before learning starts (not timed)
-    max_seconds: float = 90.0  # a slow row stops after this long (at least 60 policy steps timed)
+    max_seconds: float = 60.0  # a slow row stops after this long (at least 60 policy steps timed)
     quick: bool = False
 
 
@@ -103,22 +103,25 @@ def control_vs_physics(drive: str, steps: int) -> tuple[float, float]:
 
 # -- 2./3. the learning loop -------------------------------------------------------------------------
 class _Clock(BaseCallback):
-    """Times policy steps after the warm-up; stops a slow row after ``max_seconds``."""
+    """Times policy steps after the warm-up (wall and this process's CPU); stops a slow row after ``max_seconds``."""
 
     def __init__(self, warmup: int, max_seconds: float) -> None:
         super().__init__()
         self.warmup, self.max_seconds = warmup, max_seconds
         self.start: float | None = None
+        self.start_cpu = 0.0
         self.start_steps = 0
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0
         self.steps = 0
 
     def _on_step(self) -> bool:
         if self.start is None:
             if self.num_timesteps >= self.warmup:
-                self.start, self.start_steps = time.perf_counter(), self.num_timesteps
+                self.start, self.start_cpu = time.perf_counter(), time.process_time()
+                self.start_steps = self.num_timesteps
             return True
         self.seconds = time.perf_counter() - self.start
+        self.cpu_seconds = time.process_time() - self.start_cpu
         self.steps = self.num_timesteps - self.start_steps
         return not (self.seconds > self.max_seconds and self.steps >= 60)
 
@@ -159,6 +162,9 @@ def loop_speed(env_id: str, kwargs: dict, n_envs: int, args: Args, evaluate: boo
     env.close()
     return {
         "steps_per_s": clock.steps / clock.seconds,
+        # With one env all the loop's work is this process's: CPU time does not count the time other
+        # jobs on the machine took, so ratios of these rates hold on a busy machine too.
+        "steps_per_cpu_s": clock.steps / clock.cpu_seconds if n_envs == 1 else float("nan"),
         "replay_per_step": replay / model.num_timesteps,
         "restored": restored,
         "episodes": len(model.ep_info_buffer or []),
@@ -193,8 +199,8 @@ def main() -> None:
         result = loop_speed(env_id, kwargs, n_envs, args, evaluate)
         rows.append((label, result))
         print(
-            f"{label:58s} {result['steps_per_s']:7.1f} steps/s   replayed/policy step {result['replay_per_step']:5.1f}"
-            f"   restored starts {result['restored']:5.0f}",
+            f"{label:58s} {result['steps_per_s']:6.1f} steps/s {result['steps_per_cpu_s']:6.1f} per CPU s   "
+            f"replayed/policy step {result['replay_per_step']:5.1f}   restored starts {result['restored']:4.0f}",
             flush=True,
         )
         return result
@@ -209,7 +215,9 @@ def main() -> None:
         for stage in (num_stages - 1, num_stages // 2, 0):
             for reuse, settings in (("no reuse", no_reuse), ("reuse", recommended)):
                 for n_envs in (1, 2):
-                    if drive == "robosuite_osc" and (n_envs == 2 or stage != num_stages - 1) and reuse == "reuse":
+                    if drive == "robosuite_osc" and (
+                        n_envs == 2 or (stage == num_stages // 2) or (stage == 0 and reuse == "reuse")
+                    ):
                         continue  # the slow path: enough rows to compare, not the whole grid
                     kwargs = {**settings, "arm_drive": drive, "curriculum_stage": stage}
                     row(
@@ -221,16 +229,14 @@ def main() -> None:
     recommended_label = f"DGQL weld, K={num_stages}, stage {num_stages - 1}, reuse, {recommended_envs} env(s)"
     best = dict(rows)[recommended_label]
     control, physics = control_vs_physics("weld", args.physics_steps)
-    print("\n## targets")
+    print("\n## targets (wall-clock rates; per CPU second in brackets, robust to other jobs on the machine)")
     print(f"control step / physics (weld drive):              {control / physics:5.2f}x   (target <= 1.5x)")
-    print(
-        f"recommended DGQL at stage K-1 / plain QT-Opt:     {best['steps_per_s'] / plain['steps_per_s']:5.2f}x   "
-        f"(target >= 0.5x; {recommended_label})"
-    )
-    print(
-        f"recommended DGQL at stage K-1 / DGQL before:      {best['steps_per_s'] / before['steps_per_s']:5.2f}x   "
-        "(target >= 5x)"
-    )
+    wall, cpu = best["steps_per_s"] / plain["steps_per_s"], best["steps_per_cpu_s"] / plain["steps_per_cpu_s"]
+    print(f"recommended DGQL at stage K-1 / plain QT-Opt:     {wall:5.2f}x [{cpu:4.2f}x]   (target >= 0.5x)")
+    print(f"  (recommended: {recommended_label})")
+    wall, cpu = best["steps_per_s"] / before["steps_per_s"], best["steps_per_cpu_s"] / before["steps_per_cpu_s"]
+    print(f"recommended DGQL at stage K-1 / DGQL before:      {wall:5.2f}x [{cpu:4.2f}x]   (target >= 5x)")
+    print(f"# load average at the end: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

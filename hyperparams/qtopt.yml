@@ -71,7 +71,7 @@ DGQL/BinGraspReplay-v0:
 
 # The recommended DGQL loop on state observations (benchmarks/bench_dgql_loop.py, docs/bingrasp.md):
 # K = 15 stages (the shipped demos have 20-28 steps: about 1.7 demo steps per stage), start reuse
-# (32 pooled replay end states per stage, a quarter of resets replay afresh), evaluations every
+# (64 pooled replay end states per stage, one reset in ten replays afresh), evaluations every
 # 500 policy steps. CurriculumCallback's eval env is rebuilt from this id and kwargs (same reuse).
 DGQL/BinGraspStateReplay-v0:
   <<: *bingrasp-state
@@ -79,8 +79,8 @@ DGQL/BinGraspStateReplay-v0:
   env_kwargs:
     num_stages: 15
     replay_noise: 0.05
-    start_pool_size: 32
-    fresh_replay_share: 0.25
+    start_pool_size: 64
+    fresh_replay_share: 0.1
   callback:
     - dgql_sb3.callbacks.CurriculumCallback:
         threshold: 0.8
