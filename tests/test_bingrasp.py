@@ -474,6 +474,7 @@ def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_re
         assert callback.stage < 29, [(r.evaluated_stage, r.success) for r in callback.history]
         assert vec.get_attr("curriculum_stage") == [callback.stage] * 2
         assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
+        assert callback.eval_env.get_attr("start_pool")[0] is not None  # evaluations reuse starts too
         assert callback.restored_starts() == sum(vec.get_attr("total_restored_starts")) > 0
         log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
         assert "curriculum/restored_starts" in log

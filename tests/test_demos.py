@@ -199,3 +199,30 @@ def test_a_zip_without_meta_json_is_rejected(tmp_path):
     with pytest.raises(DemoFormatError, match="JSON"):
         load_demos(path)
     assert zipfile.is_zipfile(path)
+
+
+def test_dynamics_version_round_trips_and_format_1_files_still_load(tmp_path):
+    import dataclasses
+
+    versioned = dataclasses.replace(_set(), dynamics_version="gridworld-test-2")
+    assert load_demos(versioned.save(tmp_path / "v2.npz")).dynamics_version == "gridworld-test-2"
+    path = _set().save(tmp_path / "v1.npz")
+
+    def rewrite_meta(**changes):
+        with np.load(path) as data:
+            meta = json.loads(str(data["meta"]))
+        meta.update(changes)
+        meta = {key: value for key, value in meta.items() if value is not None}
+        _rewrite(path, meta=np.array(json.dumps(meta)))
+
+    rewrite_meta(format_version=1, dynamics_version=None)  # as a format-1 file: no dynamics key
+    old = load_demos(path)
+    assert old.dynamics_version is None and len(old) == 1
+    old.check_compatible("DGQL/LineGrid-v0", gym.spaces.Discrete(4))  # an env without a version: fine
+    with pytest.raises(DemoMismatchError, match="no dynamics version.*'gridworld-test-2'"):
+        old.check_compatible("DGQL/LineGrid-v0", gym.spaces.Discrete(4), dynamics_version="gridworld-test-2")
+    with pytest.raises(DemoMismatchError, match="'gridworld-test-2'.*'other-1'"):
+        versioned.check_compatible(None, gym.spaces.Discrete(4), dynamics_version="other-1")
+    rewrite_meta(format_version=2, dynamics_version=7)
+    with pytest.raises(DemoFormatError, match="dynamics_version must be a string"):
+        load_demos(path)

@@ -12,7 +12,8 @@
 
 Results are written atomically after every record (``<out>.json``), so an interrupted run keeps
 what it measured; the plot (``<out>.png``: stage against wall time, true-start success against env
-steps) is drawn at the end. Env steps = policy + replayed + curriculum-evaluation steps.
+steps) and the model (``<out>.zip``) are written at the end. Env steps = policy + replayed +
+curriculum-evaluation steps.
 """
 
 from __future__ import annotations
@@ -212,6 +213,7 @@ def main(argv: list[str] | None = None) -> None:
     recorder = RunRecorder(curricula[0], args, settings)
     model.learn(int(entry["n_timesteps"]), callback=CallbackList([*callbacks, recorder]))
     recorder.save(time.perf_counter() - recorder.start)
+    model.save(args.out.with_suffix(".zip"))  # for looking at its Q-values afterwards
     env.close()
     plot(args.out)
     print(f"stage {curricula[0].stage} of {curricula[0].num_stages - 1}..0 after {model.num_timesteps} policy steps; "

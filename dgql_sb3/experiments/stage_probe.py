@@ -1,0 +1,81 @@
+"""What a trained DGQL QT-Opt model believes at a BinGrasp curriculum stage: Q of a few fixed actions.
+
+``python -m dgql_sb3.experiments.stage_probe MODEL.zip --stage 13`` resets
+``DGQL/BinGraspStateReplay-v0`` (the model's env settings from ``hyperparams/qtopt.yml``, no start
+reuse) at the stage on ``--episodes`` seeds and prints, averaged over those starts:
+
+* Q (the first head) of: terminate now; one lift step with the gripper closed; the greedy (CEM) action;
+* which way the greedy action's gripper and terminate commands point;
+* the outcome (success) of "terminate now", of "lift once, then terminate" and of the greedy policy;
+* Q of "terminate" in the state one lift step later (what the lift's TD target bootstraps from).
+
+It tells apart "the critic ranks the actions wrongly" from "the critic is right but CEM does not
+find its argmax" and from "the critic has not seen the transitions".
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import dgql_envs  # noqa: F401
+from dgql_sb3 import QTOpt
+from dgql_sb3.experiments.hyperparams import read_hyperparams
+
+TERMINATE = np.array([0, 0, 0, 0, 1, 1], dtype=np.float32)
+LIFT_CLOSED = np.array([0, 0, 1, 0, 1, -1], dtype=np.float32)
+
+
+def q_first_head(model: QTOpt, obs: np.ndarray, action: np.ndarray) -> float:
+    """Q_1(s, a) with the action scaled as the policy sees it (the Box is [-1, 1] already)."""
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    with th.no_grad():
+        values = model.q_net(obs_tensor, th.as_tensor(action[None], dtype=th.float32))
+    return float(values[0, 0])
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=Path, help="a saved QTOpt model (.zip)")
+    parser.add_argument("--stage", type=int, required=True, help="the curriculum stage to probe")
+    parser.add_argument("--episodes", type=int, default=30, help="starts to average over (seeds 1000, 1001, ...)")
+    parser.add_argument("--env-id", default="DGQL/BinGraspStateReplay-v0", help="the id the model was trained on")
+    args = parser.parse_args(argv)
+    kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
+    env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
+    model = QTOpt.load(args.model, device="cpu")
+    rows: dict[str, list[float]] = {name: [] for name in (
+        "Q(terminate)", "Q(lift closed)", "Q(greedy)", "greedy closes", "greedy terminates",
+        "success: terminate", "success: lift, terminate", "success: greedy", "Q(terminate) after a lift",
+    )}  # fmt: skip
+    for i in range(args.episodes):
+        obs, _ = env.reset(seed=1000 + i)
+        greedy, _ = model.predict(obs, deterministic=True)
+        rows["Q(terminate)"].append(q_first_head(model, obs, TERMINATE))
+        rows["Q(lift closed)"].append(q_first_head(model, obs, LIFT_CLOSED))
+        rows["Q(greedy)"].append(q_first_head(model, obs, greedy))
+        rows["greedy closes"].append(float(greedy[4] > 0))
+        rows["greedy terminates"].append(float(greedy[5] > 0))
+        rows["success: terminate"].append(env.step(TERMINATE)[1])
+        env.reset(seed=1000 + i)
+        lifted, *_ = env.step(LIFT_CLOSED)
+        rows["Q(terminate) after a lift"].append(q_first_head(model, lifted, TERMINATE))
+        rows["success: lift, terminate"].append(env.step(TERMINATE)[1])
+        obs, _ = env.reset(seed=1000 + i)
+        done, reward = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        rows["success: greedy"].append(float(reward))
+    print(f"{args.model} at stage {args.stage} of {kwargs.get('num_stages')}, {args.episodes} starts:")
+    for name, values in rows.items():
+        print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
+
+
+if __name__ == "__main__":
+    main()
