@@ -7,7 +7,6 @@ Importing this package registers every ``DGQL/...`` id. Where the noisy replay h
 from __future__ import annotations
 
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -15,23 +14,13 @@ import gymnasium as gym
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
 from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length
+from dgql_envs.shipped import resolve_demo_path, shipped_demos, shipped_demos_dir
 from dgql_envs.wrappers import DemoReplayCurriculum, SuccessFromReturn, make_curriculum_env, make_replay_env
 
 __version__ = "0.1.0"
 
-#: Where the shipped demo sets live (the repository's ``demos/`` folder).
-DEMOS_DIR = Path(__file__).resolve().parent.parent / "demos"
-
-
-def shipped_demos(name: str) -> Path:
-    """Path of a demo set shipped in ``demos/``, e.g. ``shipped_demos("linegrid.npz")``."""
-    path = DEMOS_DIR / name
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"shipped demo set {name!r} not found at {path}; dgql's demo files come with the source tree "
-            "(install with `pip install -e .`) or regenerate them: `python -m dgql_envs.make_demos gridworld`"
-        )
-    return path
+#: Where the shipped demo sets live (package resource; the checkout's ``demos/`` folder in a checkout).
+DEMOS_DIR = shipped_demos_dir()
 
 
 class EnvMaker:
@@ -112,6 +101,7 @@ __all__ = [
     "make_replay_env",
     "noisy_action",
     "replay_length",
+    "resolve_demo_path",
     "save_demos",
     "shipped_demos",
 ]

@@ -291,6 +291,12 @@ def load_demos(source: str | os.PathLike[str] | DemoSet) -> DemoSet:
         raise FileNotFoundError(
             f"no demo file at {str(path)!r}; make one with `python -m dgql_envs.make_demos --help`"
         )
+    if not zipfile.is_zipfile(path):
+        # np.load would try the file as a pickle and complain about "pickled data".
+        raise DemoFormatError(
+            f"{str(path)!r} is not a demo file: dgql demo sets are .npz (zip) archives written by save_demos "
+            "or `python -m dgql_envs.make_demos`"
+        )
     try:
         with np.load(path, allow_pickle=False) as data:
             missing = [name for name in _REQUIRED_ARRAYS if name not in data.files]

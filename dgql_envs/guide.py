@@ -39,7 +39,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
 
-from dgql_envs.replay import replay_length, validate_stage
+from dgql_envs.replay import positive_int, replay_length, validate_stage
 from dgql_envs.wrappers import CurriculumStages
 
 
@@ -256,7 +256,9 @@ def make_guide_env(
     if isinstance(guide, (str, os.PathLike)):
         guide = load_guide(guide, guide_algo)
     spec = gym.spec(env_id)
-    limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
+    limit = spec.max_episode_steps
+    if max_episode_steps is not None:
+        limit = positive_int("max_episode_steps", max_episode_steps)
     inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
     env: gym.Env[Any, Any] = GuidePolicyCurriculum(
         inner, guide, guide_horizon=guide_horizon, curriculum_stage=curriculum_stage, num_stages=num_stages,

@@ -1,8 +1,11 @@
-"""Make demo sets: ``python -m dgql_envs.make_demos gridworld [--out demos/]``.
+"""Make demo sets: ``dgql-make-demos gridworld [--out FOLDER]`` (or ``python -m dgql_envs.make_demos``).
 
 ``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
 ``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
 ``DGQL/BinGrasp-v0`` with a progress bar (about 4 demos/s on one core).
+
+Output goes where ``--out`` says; by default into the checkout's ``demos/`` folder when dgql runs
+from a source checkout, else into the working folder (never into the installed package).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 import dgql_envs
 from dgql_envs.demos import Demo, DemoSet, save_demos
 from dgql_envs.gridworld.base import GridWorldEnv
+from dgql_envs.shipped import default_demo_output_dir
 from dgql_envs.wrappers import effective_kwargs
 
 
@@ -57,20 +61,48 @@ def gridworld_demo_set(env_id: str, seed: int = 0, env_kwargs: Mapping[str, Any]
     )
 
 
+def _demo_file(text: str) -> Path:
+    """argparse type of a demo file to write: a ``.npz`` path that is not a folder."""
+    path = Path(text)
+    if path.suffix != ".npz":
+        raise argparse.ArgumentTypeError(f"demo sets are .npz files; got {text!r}")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; give the .npz file to write")
+    return path
+
+
+def _demo_folder(text: str) -> Path:
+    """argparse type of a folder to write demo sets into: not an existing file."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a file; give the folder to write the demo sets into")
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m dgql_envs.make_demos", description=__doc__)
+    """Parse ``argv`` (checking ``--out`` before any demo is recorded) and write the demo sets."""
+    default_dir = default_demo_output_dir()
+    parser = argparse.ArgumentParser(
+        prog="dgql-make-demos", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="kind", required=True)
     grid = sub.add_parser("gridworld", help="one shortest-path demo per gridworld id")
-    grid.add_argument("--out", type=Path, default=dgql_envs.DEMOS_DIR, help="folder to write into")
+    grid.add_argument(
+        "--out", type=_demo_folder, default=default_dir, help=f"folder to write into (default {default_dir})"
+    )
     grasp = sub.add_parser("bingrasp", help="scripted-expert demos of DGQL/BinGrasp-v0 (needs robosuite)")
     grasp.add_argument("--episodes", type=int, default=100, help="number of successful demos in the set")
     grasp.add_argument("--seed", type=int, default=0, help="first scene seed (scenes seed, seed+1, ...)")
-    grasp.add_argument("--out", type=Path, default=None, help="file to write (default demos/bingrasp_N.npz)")
+    grasp.add_argument(
+        "--out", type=_demo_file, default=None, help=f"file to write (default {default_dir}/bingrasp_N.npz)"
+    )
     args = parser.parse_args(argv)
     if args.kind == "bingrasp":
+        if args.episodes < 1:
+            parser.error(f"--episodes must be >= 1, got {args.episodes}")
         from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
-        out = args.out or dgql_envs.DEMOS_DIR / f"bingrasp_{args.episodes}.npz"
+        out = args.out or default_dir / f"bingrasp_{args.episodes}.npz"
         demo_set = record_demo_set(args.episodes, seed=args.seed)
         path = save_demos(demo_set, out)
         tried = demo_set.extras["scenes_tried"]

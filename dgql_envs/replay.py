@@ -8,10 +8,51 @@ initial state, which is a true start of the task.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+
+
+def finite_number(name: str, value: Any, low: float | None = None, high: float | None = None) -> float:
+    """``value`` as a float if it is a finite real number in ``[low, high]``; raise ``ValueError`` otherwise.
+
+    NaN and infinities are rejected by name: a NaN noise would silently act as no noise.
+
+    >>> finite_number("replay_noise", 0.1, low=0.0)
+    0.1
+    >>> finite_number("replay_noise", float("nan"), low=0.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: replay_noise must be a finite number >= 0.0, got nan
+    """
+    bounds = ""
+    if low is not None and high is not None:
+        bounds = f" in [{low}, {high}]"
+    elif low is not None:
+        bounds = f" >= {low}"
+    elif high is not None:
+        bounds = f" <= {high}"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a finite number{bounds}, got {type(value).__name__} {value!r}")
+    number = float(value)
+    if not math.isfinite(number) or (low is not None and number < low) or (high is not None and number > high):
+        raise ValueError(f"{name} must be a finite number{bounds}, got {value!r}")
+    return number
+
+
+def positive_int(name: str, value: Any) -> int:
+    """``value`` as an int if it is an integer >= 1 (a whole float such as ``40.0`` counts); else ``ValueError``.
+
+    >>> positive_int("max_episode_steps", 40.0)
+    40
+    """
+    whole_float = isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer()
+    if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) or whole_float) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
 
 
 def validate_stage(stage: int, num_stages: int) -> int:
@@ -63,8 +104,7 @@ def noisy_action(
         noise: the noise level, >= 0; 0 returns the demo action unchanged.
         rng: the generator every random draw comes from.
     """
-    if noise < 0:
-        raise ValueError(f"replay noise must be >= 0, got {noise}")
+    noise = finite_number("replay noise", noise, low=0.0)
     if isinstance(action_space, spaces.Discrete):
         # Draw both numbers every step so the random stream does not depend on the outcome.
         flip, random_action = rng.random(), int(action_space.start) + int(rng.integers(action_space.n))

@@ -51,7 +51,15 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 
 from dgql_envs.demos import Demo, DemoSet, load_demos
-from dgql_envs.replay import default_num_stages, noisy_action, replay_length, validate_stage
+from dgql_envs.replay import (
+    default_num_stages,
+    finite_number,
+    noisy_action,
+    positive_int,
+    replay_length,
+    validate_stage,
+)
+from dgql_envs.shipped import resolve_demo_path
 
 DemoSource = DemoSet | str | os.PathLike[str]
 
@@ -87,7 +95,8 @@ class DemoReplayCurriculum(CurriculumStages):
 
     Args:
         env: the env to wrap; it must not have a ``TimeLimit`` inside (put one outside).
-        demos: a :class:`~dgql_envs.demos.DemoSet` or the path of a demo file.
+        demos: a :class:`~dgql_envs.demos.DemoSet` or the path of a demo file (a relative path is
+            resolved by :func:`dgql_envs.shipped.resolve_demo_path`: working folder, then shipped sets).
         curriculum_stage: stage ``L`` in ``[0, K - 1]``; ``None`` starts at ``K - 1`` (the paper's start).
         num_stages: ``K``; ``None`` means one more than the longest demo (paper A.1.1).
         replay_noise: Discrete actions: chance of a random action; Box actions: Gaussian std.
@@ -117,13 +126,12 @@ class DemoReplayCurriculum(CurriculumStages):
         ignored_kwargs: Sequence[str] = ("render_mode",),
     ) -> None:
         super().__init__(env)
-        if not isinstance(replay_noise, (int, float)) or replay_noise < 0:
-            raise ValueError(f"replay_noise must be a number >= 0, got {replay_noise!r}")
+        replay_noise = finite_number("replay_noise", replay_noise, low=0.0)
         if isinstance(env.action_space, gym.spaces.Discrete) and replay_noise > 1:
             raise ValueError(f"for Discrete actions replay_noise is a probability in [0, 1], got {replay_noise}")
         if max_replay_attempts < 1:
             raise ValueError(f"max_replay_attempts must be >= 1, got {max_replay_attempts}")
-        self.demos = load_demos(demos)
+        self.demos = load_demos(resolve_demo_path(demos))
         self.demos.check_compatible(env_id, env.action_space, env_kwargs, ignored_kwargs)
         self.num_stages = default_num_stages(self.demos.lengths) if num_stages is None else num_stages
         validate_stage(0, self.num_stages)  # rejects a bad num_stages with a clear message
@@ -269,7 +277,9 @@ def make_replay_env(
     kwargs, and the env's ``reset(seed=...)`` must reproduce a demo's start.
     """
     spec = gym.spec(env_id)
-    limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
+    limit = spec.max_episode_steps
+    if max_episode_steps is not None:
+        limit = positive_int("max_episode_steps", max_episode_steps)
     inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
     env: gym.Env[Any, Any] = DemoReplayCurriculum(
         inner,
@@ -299,9 +309,7 @@ class SuccessFromReturn(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], min_return: float) -> None:
         super().__init__(env)
-        if not np.isfinite(min_return):
-            raise ValueError(f"min_return must be a finite number, got {min_return!r}")
-        self.min_return = float(min_return)
+        self.min_return = finite_number("min_return", min_return)
         self._return = 0.0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -37,6 +36,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401  (registers the DGQL ids the demos were recorded on)
 from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
+from dgql_envs.replay import finite_number
+from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource
 
 
@@ -66,19 +67,6 @@ class DemoTransitions:
         return len(self.actions)
 
 
-def resolve_demo_path(demos: DemoSource) -> DemoSource:
-    """A relative demo path that does not exist from the working folder is tried from the repository root.
-
-    So ``demos: demos/linegrid.npz`` in a hyperparameter file works from any folder.
-    """
-    if isinstance(demos, DemoSet):
-        return demos
-    path = Path(demos)
-    if not path.is_absolute() and not path.exists() and (dgql_envs.DEMOS_DIR.parent / path).is_file():
-        return dgql_envs.DEMOS_DIR.parent / path
-    return demos
-
-
 def demo_transitions(
     demos: DemoSource,
     env_id: str | None = None,
@@ -92,7 +80,7 @@ def demo_transitions(
     lifted for the replay.
 
     Args:
-        demos: a demo set or the path of one (see :func:`resolve_demo_path`).
+        demos: a demo set or the path of one (relative paths: :func:`dgql_envs.shipped.resolve_demo_path`).
         env_id: the env to replay in; ``None`` uses the set's ``env_id``. Another id with the same
             dynamics gives the demos in its observations (e.g. demos recorded on
             ``DGQL/BinGrasp-v0`` replayed in ``DGQL/BinGraspState-v0``).
@@ -264,8 +252,7 @@ class DemoMixReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         demo_ratio: float = 0.5,
     ) -> None:
-        if not 0.0 <= demo_ratio <= 1.0:
-            raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio}")
+        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
         super().__init__(
             buffer_size,
             observation_space,

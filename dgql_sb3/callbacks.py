@@ -18,6 +18,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_wrapper
 
+from dgql_envs.replay import finite_number, validate_stage
+
 #: Attribute under which the curriculum stage is stored on the model, so that it is saved with it.
 STAGE_ATTRIBUTE = "dgql_curriculum_stage"
 
@@ -110,7 +112,8 @@ class CurriculumCallback(BaseCallback):
             raise ValueError(f"eval_every_episodes must be >= 1 or None, got {eval_every_episodes}")
         self.eval_every_episodes = eval_every_episodes
         self._episodes_since_eval = 0
-        if not 0 < threshold <= 1:
+        threshold = finite_number("threshold (beta)", threshold, high=1.0)
+        if threshold <= 0:
             raise ValueError(f"threshold (beta) must be in (0, 1], got {threshold}")
         if eval_freq < 1 or n_eval_episodes < 1:
             raise ValueError(
@@ -130,7 +133,7 @@ class CurriculumCallback(BaseCallback):
         assert self.training_env is not None
         try:
             stages = self.training_env.get_attr("curriculum_stage")
-            self.num_stages = int(self.training_env.get_attr("num_stages", indices=[0])[0])
+            num_stages = {int(k) for k in self.training_env.get_attr("num_stages")}
         except AttributeError:
             raise ValueError(
                 "CurriculumCallback needs curriculum envs: make the training env with demos=... "
@@ -141,11 +144,24 @@ class CurriculumCallback(BaseCallback):
             self.eval_env = make_eval_env_like(self.training_env, seed=seed)
         else:
             self.eval_env = BaseAlgorithm._wrap_env(self._eval_env_arg)  # type: ignore[arg-type]
+        try:
+            eval_num_stages = {int(k) for k in self.eval_env.get_attr("num_stages")}
+        except AttributeError:
+            raise ValueError("the eval env of CurriculumCallback must be a curriculum env too") from None
+        if len(num_stages | eval_num_stages) != 1:
+            raise ValueError(
+                f"the training envs have num_stages {sorted(num_stages)} and the eval env {sorted(eval_num_stages)}; "
+                "CurriculumCallback moves them all together, so they need the same number of stages"
+            )
+        self.num_stages = num_stages.pop()
         saved = getattr(self.model, STAGE_ATTRIBUTE, None)
         self._apply_stage(int(saved) if saved is not None else int(min(stages)))
 
     def _apply_stage(self, stage: int) -> None:
         assert self.training_env is not None and self.eval_env is not None
+        # Checked here, in this process: an error raised inside a SubprocVecEnv worker kills it, and
+        # the parent would see only a bare EOFError.
+        stage = validate_stage(stage, self.num_stages)
         self.training_env.env_method("set_curriculum_stage", stage)
         self.eval_env.env_method("set_curriculum_stage", stage)
         self.stage = stage

@@ -1,20 +1,31 @@
-"""The one place that teaches rl_zoo3 the dgql algorithms: ``python -m dgql_sb3.zoo train ...``.
+"""The one place that teaches rl_zoo3 the dgql algorithms: ``dgql-zoo train ...`` (``python -m dgql_sb3.zoo``).
 
-``python -m dgql_sb3.zoo train --algo qtopt --env DGQL/BinGraspState-v0`` behaves exactly like
-``rl_zoo3 train`` (same arguments, logs, saved models), with the algorithms of :data:`ALGORITHMS`
-added to rl_zoo3's ``ALGOS`` and the ``DGQL/...`` ids registered. ``enjoy`` works the same way.
-When ``-conf``/``--conf-file`` is not given for a dgql algorithm, the repository's
-``hyperparams/<algo>.yml`` is used (rl_zoo3 would look inside its own package). DQN and SAC
-stay on plain ``rl_zoo3 train``. A YAML may name ``dgql_sb3.buffers.DemoMixReplayBuffer`` as
-``replay_buffer_class``.
+``dgql-zoo train --algo qtopt --env DGQL/BinGraspState-v0`` behaves exactly like ``rl_zoo3 train``
+(same arguments, logs, saved models), with the algorithms of :data:`ALGORITHMS` added to rl_zoo3's
+``ALGOS`` and the ``DGQL/...`` ids registered. When ``-conf``/``--conf-file`` is not given, the
+YAML shipped with dgql (``hyperparams/<algo>.yml``, inside the installed package) is used where
+there is one (the dgql algorithms and ``dqn``); rl_zoo3 would look inside its own package.
+
+``enjoy`` and ``record-video`` (rl_zoo3's ``record_video``, which cannot make a DGQL id on its own)
+run a curriculum env at stage 0, the task's true start, unless ``--env-kwargs curriculum_stage:N``
+asks for another stage: a model trained with DGQL is watched on the task as it is, not next to the
+goal where the curriculum began.
+
+A YAML may name ``dgql_sb3.buffers.DemoMixReplayBuffer`` as ``replay_buffer_class``.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import runpy
 import sys
 from collections.abc import Sequence
+from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from dgql_sb3.awac import AWAC
@@ -31,10 +42,17 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {
     "awac": AWAC,
 }
 
-#: The repository's hyperparameter folder.
-HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "hyperparams"
+#: Subcommands: rl_zoo3 module run for each.
+COMMANDS: dict[str, str] = {"train": "rl_zoo3.train", "enjoy": "rl_zoo3.enjoy", "record-video": "rl_zoo3.record_video"}
 
-_COMMANDS = ("train", "enjoy")
+#: Commands that watch a trained model: they run curriculum envs at the true start by default.
+_WATCH_COMMANDS = ("enjoy", "record-video")
+
+
+def shipped_hyperparams(algo: str) -> Path | None:
+    """The YAML shipped with dgql for ``algo`` (``hyperparams/<algo>.yml``), or ``None`` if there is none."""
+    path = files("dgql_sb3").joinpath("hyperparams", f"{algo}.yml")
+    return Path(str(path)) if path.is_file() else None
 
 
 def register_algorithms() -> None:
@@ -60,38 +78,134 @@ def register_algorithms() -> None:
 
 
 def _with_default_config(args: list[str]) -> list[str]:
-    """``args`` plus ``--conf-file hyperparams/<algo>.yml`` for a dgql algorithm without a config."""
+    """``args`` plus ``--conf-file <shipped hyperparams/<algo>.yml>`` when no config is given and one is shipped."""
     if any(a in ("-conf", "--conf-file") or a.startswith("--conf-file=") for a in args):
         return args
-    algo = None
-    for i, arg in enumerate(args):
-        if arg == "--algo" and i + 1 < len(args):
-            algo = args[i + 1]
-        elif arg.startswith("--algo="):
-            algo = arg.split("=", 1)[1]
-    if algo in ALGORITHMS:
-        return [*args, "--conf-file", str(HYPERPARAMS_DIR / f"{algo}.yml")]
-    return args
+    algo = _watch_parser().parse_known_args(args)[0].algo
+    config = shipped_hyperparams(algo) if algo else None
+    return args if config is None else [*args, "--conf-file", str(config)]
+
+
+def _watch_parser() -> argparse.ArgumentParser:
+    """The few rl_zoo3 arguments the zoo entry reads itself (the rest go to rl_zoo3 untouched)."""
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--algo")
+    parser.add_argument("--env")
+    parser.add_argument("-f", "--folder", default="rl-trained-agents")
+    parser.add_argument("--exp-id", type=int, default=0)
+    parser.add_argument("--env-kwargs", nargs="+")
+    return parser
+
+
+def _saved_env_kwargs(folder: str, algo: str, env_id: str, exp_id: int) -> dict[str, Any]:
+    """The env kwargs rl_zoo3's ``enjoy`` reads from a run's folder (its config's, then its command line's)."""
+    from huggingface_sb3 import EnvironmentName
+    from rl_zoo3.utils import get_latest_run_id, get_saved_hyperparams
+
+    env_name = EnvironmentName(env_id)
+    if exp_id == 0:
+        exp_id = get_latest_run_id(os.path.join(folder, algo), env_name)
+    log_path = os.path.join(folder, algo, f"{env_name}_{exp_id}") if exp_id > 0 else os.path.join(folder, algo)
+    stats_path = os.path.join(log_path, env_name)
+    kwargs = dict(get_saved_hyperparams(stats_path)[0].get("env_kwargs") or {})
+    args_path = os.path.join(stats_path, "args.yml")
+    if os.path.isfile(args_path):
+        import yaml
+
+        with open(args_path) as handle:
+            saved = yaml.load(handle, Loader=yaml.UnsafeLoader)  # rl_zoo3 writes it with python tags
+        kwargs = dict(saved.get("env_kwargs") or kwargs)
+    return kwargs
+
+
+def is_curriculum_env(env_id: str, env_kwargs: dict[str, Any]) -> bool:
+    """Whether ``gym.make(env_id, **env_kwargs)`` has a curriculum (made once to find out)."""
+    env = gym.make(env_id, **env_kwargs)
+    try:
+        env.get_wrapper_attr("num_stages")
+        return True
+    except AttributeError:
+        return False
+    finally:
+        env.close()
+
+
+def _at_true_start(command: str, args: list[str]) -> list[str]:
+    """``args`` of ``enjoy``/``record-video`` with ``--env-kwargs curriculum_stage:0`` for a curriculum env.
+
+    Nothing is added when the user names a stage or the env has no curriculum.
+    """
+    known = _watch_parser().parse_known_args(args)[0]
+    given = _env_kwargs_values(known.env_kwargs or [])
+    if known.env is None or known.algo is None or "curriculum_stage" in given:
+        return args
+    import dgql_envs  # noqa: F401  (registers the DGQL ids)
+
+    try:
+        saved = _saved_env_kwargs(known.folder, known.algo, known.env, known.exp_id)
+    except (OSError, ValueError):
+        saved = {}  # no such run: rl_zoo3 reports that itself
+    if not is_curriculum_env(known.env, {**saved, **given}):
+        return args
+    print(
+        f"dgql: {command} runs {known.env} at curriculum stage 0, the task's true start "
+        "(pass --env-kwargs curriculum_stage:N to watch another stage)"
+    )
+    if "--env-kwargs" in args:
+        at = args.index("--env-kwargs") + 1
+        return [*args[:at], "curriculum_stage:0", *args[at:]]
+    return [*args, "--env-kwargs", "curriculum_stage:0"]
+
+
+def _env_kwargs_values(pairs: Sequence[str]) -> dict[str, Any]:
+    """``key:value`` command-line pairs evaluated the way rl_zoo3's ``StoreDict`` does."""
+    from rl_zoo3.utils import StoreDict
+
+    namespace = argparse.Namespace()
+    StoreDict(option_strings=["--env-kwargs"], dest="env_kwargs", nargs="+")(
+        argparse.ArgumentParser(), namespace, list(pairs)
+    )
+    return dict(namespace.env_kwargs)
+
+
+def _usage() -> str:
+    return (
+        f"usage: dgql-zoo {{{','.join(COMMANDS)}}} [rl_zoo3 arguments]\n\n"
+        "rl_zoo3 train / enjoy / record_video with the dgql algorithms and DGQL ids registered.\n"
+        f"dgql algorithms: {', '.join(ALGORITHMS)}. Without -conf, train uses the YAML shipped with dgql.\n"
+        "enjoy and record-video run curriculum envs at stage 0 (the true start) unless\n"
+        "--env-kwargs curriculum_stage:N is given. `dgql-zoo COMMAND --help` lists rl_zoo3's arguments."
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Run ``train`` or ``enjoy`` of rl_zoo3 with the dgql algorithms and envs registered."""
+    """Run rl_zoo3's ``train``, ``enjoy`` or ``record_video`` with the dgql algorithms and envs registered."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] not in _COMMANDS:
-        raise SystemExit(
-            f"usage: python -m dgql_sb3.zoo {{{','.join(_COMMANDS)}}} [rl_zoo3 arguments]; "
-            f"dgql algorithms: {', '.join(ALGORITHMS)}"
-        )
+    if args[:1] in (["-h"], ["--help"]):
+        print(_usage())
+        return
+    if not args or args[0] not in COMMANDS:
+        raise SystemExit(_usage())
     command, rest = args[0], args[1:]
     import dgql_envs  # noqa: F401  (registers the DGQL ids)
 
     register_algorithms()
     if command == "train":
-        from rl_zoo3.train import train as run
+        rest = _with_default_config(rest)
+    elif "-h" not in rest and "--help" not in rest:
+        rest = _at_true_start(command, rest)
+    sys.argv = [f"dgql-zoo {command}", *rest]
+    if command == "record-video":
+        # rl_zoo3's record_video is a script (its code runs under `if __name__ == "__main__"`).
+        runpy.run_module(COMMANDS[command], run_name="__main__", alter_sys=True)
+    elif command == "train":
+        from rl_zoo3.train import train
+
+        train()
     else:
-        from rl_zoo3.enjoy import enjoy as run
-    sys.argv = [f"rl_zoo3 {command}", *(_with_default_config(rest) if command == "train" else rest)]
-    run()
+        from rl_zoo3.enjoy import enjoy
+
+        enjoy()
 
 
 if __name__ == "__main__":

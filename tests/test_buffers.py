@@ -11,13 +11,13 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 import dgql_envs
 from dgql_envs.demos import DemoMismatchError, load_demos
+from dgql_envs.shipped import resolve_demo_path
 from dgql_sb3.buffers import (
     DemoMixReplayBuffer,
     DemoTransitions,
     add_demos_to_buffer,
     add_transitions,
     demo_transitions,
-    resolve_demo_path,
 )
 from tests.point_reach import controller_demos
 
@@ -106,7 +106,7 @@ def test_memory_optimised_buffers_are_refused() -> None:
         add_transitions(buffer, demo_transitions(LINE))
 
 
-def test_relative_demo_paths_resolve_from_the_repository(tmp_path, monkeypatch) -> None:
+def test_relative_demo_paths_resolve_to_the_shipped_sets(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
-    assert resolve_demo_path(LINE) == dgql_envs.DEMOS_DIR.parent / LINE
+    assert resolve_demo_path(LINE) == dgql_envs.shipped_demos("linegrid.npz")
     assert len(demo_transitions(LINE)) == 19

@@ -151,3 +151,50 @@ def test_eval_every_episode_as_in_algorithm_1(line_demos):
     assert above_zero == ends.times[: len(above_zero)], "one evaluation at the end of every episode"
     with pytest.raises(ValueError, match="eval_every_episodes"):
         CurriculumCallback(eval_every_episodes=0)
+
+
+def test_an_out_of_range_stage_is_refused_in_the_parent_before_subprocess_workers_see_it(line_demos):
+    # SB3's SubprocVecEnv workers die on an exception in env_method; the parent then sees a bare EOFError.
+    env = make_vec_env(EnvMaker("DGQL/LineGrid-v0", length=6, demos=line_demos), n_envs=2, vec_env_cls=SubprocVecEnv)
+    try:
+        model = DQN("MlpPolicy", env, seed=0, **FAST_DQN)
+        model.dgql_curriculum_stage = 99  # e.g. a model saved on a longer demo set
+        callback = CurriculumCallback(threshold=0.8, eval_freq=100, n_eval_episodes=1)
+        with pytest.raises(ValueError, match=r"curriculum stage 99 is out of range.*\[0, 5\]"):
+            model.learn(10, callback=callback)
+        assert env.get_attr("curriculum_stage") == [5, 5]  # the workers are alive and unchanged
+    finally:
+        env.close()
+
+
+def test_envs_with_different_numbers_of_stages_are_refused(line_demos):
+    env = _line6(line_demos)
+    eval_env = _line6(line_demos, num_stages=3)
+    model = DQN("MlpPolicy", env, seed=0, **FAST_DQN)
+    with pytest.raises(ValueError, match="same number of stages"):
+        model.learn(10, callback=CurriculumCallback(eval_env=eval_env, eval_freq=100, n_eval_episodes=1))
+
+
+def test_a_short_dgql_run_writes_the_curriculum_scalars_to_a_tensorboard_event_file(line_demos, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = DQN("MlpPolicy", _line6(line_demos), seed=0, tensorboard_log=str(tmp_path), **FAST_DQN)
+    model.learn(300, callback=CurriculumCallback(threshold=0.8, eval_freq=50, n_eval_episodes=2), tb_log_name="dgql")
+    event_files = list(tmp_path.glob("dgql_1/events.out.tfevents.*"))
+    assert len(event_files) == 1
+    events = EventAccumulator(str(event_files[0]))
+    events.Reload()
+    assert {"curriculum/stage", "curriculum/success"} <= set(events.Tags()["scalars"])
+    stages = [event.value for event in events.Scalars("curriculum/stage")]
+    successes = [event.value for event in events.Scalars("curriculum/success")]
+    assert stages and all(0 <= stage <= 5 for stage in stages)
+    assert successes and all(0.0 <= success <= 1.0 for success in successes)
+
+
+def test_tensorboard_is_installed_by_the_set_up():
+    # SB3's tensorboard_log= and rl_zoo3 -tb fail with "tensorboard is not installed" without it.
+    import tomllib
+    from pathlib import Path
+
+    project = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]
+    assert any(requirement.startswith("tensorboard") for requirement in project["dependencies"])

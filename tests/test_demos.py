@@ -86,11 +86,14 @@ def test_missing_file_raises_file_not_found_with_hint(tmp_path):
         load_demos(tmp_path / "nope.npz")
 
 
-def test_corrupt_file_raises_format_error(tmp_path):
-    path = tmp_path / "bad.npz"
-    path.write_bytes(b"this is not a zip file at all")
-    with pytest.raises(DemoFormatError, match="not a readable"):
+def test_a_text_file_given_as_a_demo_set_is_not_a_demo_file(tmp_path):
+    path = tmp_path / "notes.npz"
+    path.write_text("these are my notes, not demonstrations\n")
+    with pytest.raises(DemoFormatError, match="is not a demo file") as error:
         load_demos(path)
+    assert "pickle" not in str(error.value)
+    with pytest.raises(DemoFormatError, match="is not a demo file"):
+        gym.make("DGQL/LineGrid-v0", demos=str(path))
 
 
 def test_truncated_file_raises_format_error(tmp_path):

@@ -16,15 +16,21 @@ from tests.point_reach import ENV_ID, controller_demos
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _train(tmp_path: Path, *args: str, extra_path: str = "") -> subprocess.CompletedProcess[str]:
+def _zoo(tmp_path: Path, *args: str, extra_path: str = "") -> subprocess.CompletedProcess[str]:
     env = {
         **os.environ,
         "OMP_NUM_THREADS": "1",
         "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), extra_path])),
     }
-    command = [sys.executable, "-m", "dgql_sb3.zoo", "train", *args, "--eval-freq", "-1", "-f", str(tmp_path),
-               "--seed", "0", "--num-threads", "1"]  # fmt: skip
+    command = [sys.executable, "-m", "dgql_sb3.zoo", *args]
     return subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+
+
+def _train(tmp_path: Path, *args: str, extra_path: str = "") -> subprocess.CompletedProcess[str]:
+    return _zoo(
+        tmp_path, "train", *args, "--eval-freq", "-1", "-f", str(tmp_path), "--seed", "0", "--num-threads", "1",
+        extra_path=extra_path,
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -97,3 +103,65 @@ def test_register_adds_algorithms_and_refuses_conflicts(monkeypatch: pytest.Monk
 def test_unknown_command_exits_with_usage() -> None:
     with pytest.raises(SystemExit, match="usage"):
         zoo.main(["fly"])
+
+
+@pytest.fixture(scope="module")
+def line_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A DQN run of DGQL/LineGridReplay-v0 (the shipped dqn.yml, picked by the zoo entry), for the watch commands."""
+    folder = tmp_path_factory.mktemp("line_model")
+    result = _train(folder, "--algo", "dqn", "--env", "DGQL/LineGridReplay-v0", "-n", "300")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return folder
+
+
+def test_enjoy_runs_a_curriculum_env_at_the_true_start_and_says_so(line_model: Path) -> None:
+    result = _zoo(line_model, "enjoy", "--algo", "dqn", "--env", "DGQL/LineGridReplay-v0", "-f", str(line_model),
+                  "--no-render", "-n", "200")  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at curriculum stage 0, the task's true start" in result.stdout
+    lengths = [int(line.split()[-1]) for line in result.stdout.splitlines() if line.startswith("Episode Length")]
+    # From the true start the goal is 19 steps away: no episode can be shorter (stage 19 starts 1 step away).
+    assert lengths and min(lengths) >= 19, lengths
+
+
+def test_enjoy_keeps_a_stage_the_user_asks_for(line_model: Path) -> None:
+    result = _zoo(line_model, "enjoy", "--algo", "dqn", "--env", "DGQL/LineGridReplay-v0", "-f", str(line_model),
+                  "--no-render", "-n", "60", "--env-kwargs", "curriculum_stage:19")  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "true start" not in result.stdout
+
+
+def _video_frames(folder: Path) -> int:
+    import imageio.v3 as iio
+
+    videos = list(folder.glob("*.mp4"))
+    assert len(videos) == 1, f"expected one video in {folder}, found {videos}"
+    assert videos[0].stat().st_size > 0
+    return sum(1 for _frame in iio.imiter(videos[0], plugin="FFMPEG"))
+
+
+def test_record_video_writes_a_video_of_a_gridworld_at_the_true_start(line_model: Path) -> None:
+    out = line_model / "videos"
+    result = _zoo(line_model, "record-video", "--algo", "dqn", "--env", "DGQL/LineGridReplay-v0",
+                  "-f", str(line_model), "-n", "30", "-o", str(out))  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at curriculum stage 0" in result.stdout
+    assert _video_frames(out) >= 30  # about one frame per step
+
+
+@pytest.mark.robot
+def test_record_video_writes_a_video_of_bingrasp(tmp_path: Path) -> None:
+    trained = _train(tmp_path, "--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0", "-n", "20")
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    out = tmp_path / "videos"
+    result = _zoo(tmp_path, "record-video", "--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0",
+                  "-f", str(tmp_path), "-n", "10", "-o", str(out))  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at curriculum stage 0" in result.stdout
+    assert _video_frames(out) >= 10
+
+
+def test_help_names_the_commands_and_the_true_start(capsys: pytest.CaptureFixture[str]) -> None:
+    zoo.main(["--help"])
+    out = capsys.readouterr().out
+    assert "train,enjoy,record-video" in out and "true start" in out

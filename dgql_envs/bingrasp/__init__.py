@@ -43,14 +43,14 @@ def make_bingrasp(
         demos: a demo set or file; ``None`` uses ``shipped_demos`` (the ``...Replay-v0`` ids) or none.
         curriculum_stage, num_stages, replay_noise, max_replay_attempts: see
             :class:`dgql_envs.wrappers.DemoReplayCurriculum`.
-        shipped_demos: file name in ``demos/`` used when ``demos`` is ``None``.
+        shipped_demos: name of a shipped demo set (:mod:`dgql_envs.shipped`) used when ``demos`` is ``None``.
         **env_kwargs: forwarded to :class:`BinGraspEnv` (``observation``, ``image_size``, ...).
     """
     from dgql_envs.bingrasp.env import BinGraspEnv
     from dgql_envs.wrappers import make_curriculum_env
 
     if demos is None and shipped_demos is not None:
-        from dgql_envs import shipped_demos as shipped_path
+        from dgql_envs.shipped import shipped_demos as shipped_path
 
         demos = shipped_path(shipped_demos)
     return make_curriculum_env(

@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorch
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
+from dgql_envs.replay import finite_number
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.awac.policies import (
     AWACActor,
@@ -111,10 +112,9 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if awac_lambda <= 0:
-            raise ValueError(f"awac_lambda must be > 0, got {awac_lambda}")
-        if max_weight <= 0:
-            raise ValueError(f"max_weight must be > 0, got {max_weight}")
+        for name, value in (("awac_lambda", awac_lambda), ("max_weight", max_weight)):
+            if finite_number(name, value) <= 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
         if n_action_samples < 1 or offline_steps < 0:
             raise ValueError(
                 f"need n_action_samples >= 1 and offline_steps >= 0, got {n_action_samples}, {offline_steps}"

@@ -17,14 +17,14 @@ from stable_baselines3.dqn.policies import MlpPolicy as DQNMlpPolicy
 from stable_baselines3.dqn.policies import MultiInputPolicy as DQNMultiInputPolicy
 from torch.nn import functional as F
 
+from dgql_envs.replay import finite_number
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.buffers import DemoLearnerMixin
 from dgql_sb3.qtopt import QTOpt, QTOptPolicy
 
 
 def _check_alpha(cql_alpha: float) -> None:
-    if cql_alpha < 0:
-        raise ValueError(f"cql_alpha must be >= 0 (0 is plain Q-learning), got {cql_alpha}")
+    finite_number("cql_alpha (0 is plain Q-learning)", cql_alpha, low=0.0)
 
 
 class CQLDQN(DemoLearnerMixin, DQN):

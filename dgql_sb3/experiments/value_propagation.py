@@ -398,5 +398,10 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
     return runs
 
 
+def cli() -> None:
+    """Console script ``dgql-study`` (the runs are written to ``--out``, not returned)."""
+    main()
+
+
 if __name__ == "__main__":
     main()
