@@ -70,8 +70,8 @@ def resolve_demo_path(demos: _Source) -> _Source | Path:
     ``NAME``) where ``NAME`` is a shipped set resolves to that set. Anything else (a loaded set, an
     absolute path, a path that exists) is returned unchanged.
 
-    >>> resolve_demo_path("demos/linegrid.npz").name
-    'linegrid.npz'
+    >>> resolve_demo_path("linegrid.npz") == shipped_demos("linegrid.npz")  # no such file in the working folder
+    True
     """
     if not isinstance(demos, (str, os.PathLike)):
         return demos

@@ -16,3 +16,14 @@ def line_demos(tmp_path):
     from dgql_envs.make_demos import gridworld_demo_set
 
     return gridworld_demo_set("DGQL/LineGrid-v0", env_kwargs={"length": 6}).save(tmp_path / "line6.npz")
+
+
+@pytest.fixture(autouse=True)
+def _robot_tests_are_marked(request):
+    """A test without the ``robot`` marker must not import robosuite (``make test-fast`` runs it without)."""
+    import sys
+
+    had_robosuite = "robosuite" in sys.modules
+    yield
+    if not had_robosuite and "robosuite" in sys.modules and request.node.get_closest_marker("robot") is None:
+        pytest.fail(f"{request.node.nodeid} imports robosuite: mark it @pytest.mark.robot")

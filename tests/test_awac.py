@@ -52,6 +52,7 @@ def test_bad_arguments() -> None:
         AWAC("MlpPolicy", gym.make(ENV_ID), offline_steps=10).learn(10)
 
 
+@pytest.mark.robot
 def test_bingrasp_smoke() -> None:
     for env_id in bingrasp_ids():
         policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"

@@ -78,6 +78,7 @@ def test_needs_demos() -> None:
         BC("MlpPolicy", gym.make("DGQL/LineGrid-v0")).pretrain(10)
 
 
+@pytest.mark.robot
 def test_bingrasp_smoke() -> None:
     for env_id in bingrasp_ids():
         path = Path(dgql_envs.DEMOS_DIR / "bingrasp_100.npz")

@@ -92,6 +92,7 @@ def test_negative_alpha_is_rejected() -> None:
         CQLDQN("MlpPolicy", gym.make("DGQL/LineGrid-v0"), cql_alpha=-1.0)
 
 
+@pytest.mark.robot
 def test_bingrasp_smoke() -> None:
     for env_id in bingrasp_ids():
         policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"

@@ -1,14 +1,32 @@
-"""The examples in the docstrings of the core modules run as written (from the repository root)."""
+"""The examples in the docstrings of every dgql module run as written (from the repository root)."""
 
 import doctest
+import importlib
+import pkgutil
 
 import pytest
 
-import dgql_envs.replay
-import dgql_envs.wrappers
+import dgql_envs
+import dgql_sb3
+
+#: Modules that import robosuite when imported.
+ROBOT_MODULES = ("dgql_envs.bingrasp.",)
 
 
-@pytest.mark.parametrize("module", [dgql_envs.replay, dgql_envs.wrappers])
-def test_docstring_examples(module):
-    result = doctest.testmod(module, raise_on_error=False)
-    assert result.attempted > 0 and result.failed == 0
+def _modules() -> list:
+    names = []
+    for package in (dgql_envs, dgql_sb3):
+        names.append(package.__name__)
+        names += [info.name for info in pkgutil.walk_packages(package.__path__, prefix=package.__name__ + ".")]
+    return [pytest.param(name, marks=pytest.mark.robot) if name.startswith(ROBOT_MODULES) else name for name in names]
+
+
+@pytest.mark.parametrize("name", _modules())
+def test_docstring_examples(name):
+    result = doctest.testmod(importlib.import_module(name), raise_on_error=False, verbose=False)
+    assert result.failed == 0
+
+
+def test_the_core_modules_have_examples():
+    for module in ("dgql_envs.replay", "dgql_envs.wrappers", "dgql_envs.shipped", "dgql_envs.guide"):
+        assert doctest.testmod(importlib.import_module(module)).attempted > 0, module

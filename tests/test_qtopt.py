@@ -101,6 +101,7 @@ def test_logs_under_train() -> None:
     assert {"train/loss", "train/q_mean", "train/target_q_mean"} <= set(logged)
 
 
+@pytest.mark.robot
 def test_bingrasp_smoke() -> None:
     for env_id in bingrasp_ids():
         policy = "CnnPolicy" if env_id == "DGQL/BinGrasp-v0" else "MlpPolicy"

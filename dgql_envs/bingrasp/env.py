@@ -83,7 +83,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``dx, dy, dz``: gripper displacement, ``0.03`` m per unit, as a target relative to the
       current grip point, in the world frame (x away from the robot, z up). Targets are clipped to
       a box above the bins (fingertips cannot be driven through the bin floor).
-    * ``dyaw``: rotation about the vertical, ``0.25`` rad per unit; the yaw target stays in
+    * ``dyaw``: rotation about the vertical, ``0.2`` rad per unit (``MAX_YAW``); the yaw target stays in
       ``[-pi/2, pi/2]``.
     * ``grip``: ``> 0`` closes the gripper, ``<= 0`` opens it (robosuite ramps the finger command
       over ~5 steps).
