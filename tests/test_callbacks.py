@@ -193,8 +193,8 @@ def test_a_short_dgql_run_writes_the_curriculum_scalars_to_a_tensorboard_event_f
 
 def test_tensorboard_is_installed_by_the_set_up():
     # SB3's tensorboard_log= and rl_zoo3 -tb fail with "tensorboard is not installed" without it.
-    import tomllib
     from pathlib import Path
 
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     project = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]
     assert any(requirement.startswith("tensorboard") for requirement in project["dependencies"])

@@ -47,7 +47,7 @@ def fresh(tmp_path_factory: pytest.TempPathFactory) -> FreshInstall:
     source = root / "source"
     shutil.copytree(
         REPO, source, symlinks=True,
-        ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__", "logs", "runs", ".*_cache"),
+        ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__", "logs", "runs", ".*cache"),
     )  # fmt: skip
     built = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(root / "dist"),
