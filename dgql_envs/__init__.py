@@ -6,13 +6,12 @@ Importing this package registers every ``DGQL/...`` id. Where the noisy replay h
 
 from __future__ import annotations
 
-from functools import partial
 from typing import Any
 
 import gymnasium as gym
 
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
-from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
+from dgql_envs.gridworld import LAYOUTS, LineGridEnv, MazeGridEnv, RoomsGridEnv
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length
 from dgql_envs.shipped import resolve_demo_path, shipped_demos, shipped_demos_dir
 from dgql_envs.wrappers import DemoReplayCurriculum, SuccessFromReturn, make_curriculum_env, make_replay_env
@@ -37,18 +36,6 @@ class EnvMaker:
         return gym.make(self.env_id, **self.make_kwargs)
 
 
-class _ShippedDemoEntryPoint:
-    """Entry point of a ``...Replay-v0`` id: the base id with its shipped demo set by default."""
-
-    def __init__(self, env_cls: type[gym.Env[Any, Any]], demo_env_id: str, demo_file: str) -> None:
-        self.env_cls, self.demo_env_id, self.demo_file = env_cls, demo_env_id, demo_file
-
-    def __call__(self, demos: Any = None, **kwargs: Any) -> gym.Env[Any, Any]:
-        return make_curriculum_env(
-            self.env_cls, self.demo_env_id, demos=shipped_demos(self.demo_file) if demos is None else demos, **kwargs
-        )
-
-
 # Gridworlds (paper A.1.1), in rising difficulty. Time limit: twice the number of free cells.
 # Each has a plain id and a `...Replay-v0` id that loads its shipped shortest-path demo by default
 # (rl_zoo3 keys hyperparameters by id, so plain DQN and DGQL need one id each).
@@ -58,11 +45,15 @@ GRIDWORLDS: dict[str, tuple[type[gym.Env[Any, Any]], int, str]] = {
     "DGQL/MazeGrid-v0": (MazeGridEnv, 120, "mazegrid.npz"),
 }
 
-for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
-    gym.register(id=_env_id, entry_point=partial(make_curriculum_env, _env_cls, _env_id), max_episode_steps=_limit)
+# Entry points are strings and kwargs JSON, so that specs serialise (a Minari dataset stores its env's spec).
+for _layout, (_env_id, _env_cls) in LAYOUTS.items():
+    _limit, _demo_file = GRIDWORLDS[_env_id][1:]
+    _kwargs = {"layout": _layout}
+    gym.register(_env_id, "dgql_envs.gridworld:make_gridworld", kwargs=_kwargs, max_episode_steps=_limit)
     gym.register(
-        id=_env_id.replace("-v0", "Replay-v0"),
-        entry_point=_ShippedDemoEntryPoint(_env_cls, _env_id, _demo_file),
+        _env_id.replace("-v0", "Replay-v0"),
+        "dgql_envs.gridworld:make_gridworld",
+        kwargs={**_kwargs, "shipped_demos": _demo_file},
         max_episode_steps=_limit,
     )
 
@@ -74,12 +65,12 @@ gym.register(id="DGQL/Guided-v0", entry_point="dgql_envs.guide:make_guide_env", 
 # gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
 # given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and
 # state ids share dynamics and demo sets; `...Replay-v0` load demos/bingrasp_100.npz by default.
-from dgql_envs.bingrasp import BINGRASP_IDS, make_bingrasp  # noqa: E402  (no robosuite import)
+from dgql_envs.bingrasp import BINGRASP_IDS  # noqa: E402  (no robosuite import)
 
 for _env_id, (_observation, _shipped) in BINGRASP_IDS.items():
     gym.register(
         id=_env_id,
-        entry_point=make_bingrasp,
+        entry_point="dgql_envs.bingrasp:make_bingrasp",
         kwargs={"observation": _observation, "shipped_demos": _shipped},
         max_episode_steps=None,
     )

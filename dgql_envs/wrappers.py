@@ -60,6 +60,7 @@ from dgql_envs.replay import (
     validate_stage,
 )
 from dgql_envs.shipped import resolve_demo_path
+from dgql_envs.shipped import shipped_demos as shipped_demo_path
 
 DemoSource = DemoSet | str | os.PathLike[str]
 
@@ -229,17 +230,21 @@ def make_curriculum_env(
     env_cls: type[gym.Env[Any, Any]],
     env_id: str,
     demos: DemoSource | None = None,
+    shipped_demos: str | None = None,
     curriculum_stage: int | None = None,
     num_stages: int | None = None,
     replay_noise: float = 0.0,
     max_replay_attempts: int = 10,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
-    """Entry point of the registered ids: ``env_cls(**env_kwargs)``, wrapped when ``demos`` is given.
+    """Entry point of the registered ids: ``env_cls(**env_kwargs)``, wrapped when there are demos.
 
-    ``env_kwargs`` are forwarded to ``env_cls`` only. Without ``demos`` the curriculum kwargs must
-    stay at their defaults (there is nothing to replay).
+    ``demos`` (a set or a path) wins over ``shipped_demos`` (the name of a shipped set, the default
+    of the ``...Replay-v0`` ids). ``env_kwargs`` are forwarded to ``env_cls`` only. Without demos the
+    curriculum kwargs must stay at their defaults (there is nothing to replay).
     """
+    if demos is None and shipped_demos is not None:
+        demos = shipped_demo_path(shipped_demos)
     env = env_cls(**env_kwargs)
     if demos is None:
         if curriculum_stage is not None or num_stages is not None:

@@ -49,14 +49,11 @@ def make_bingrasp(
     from dgql_envs.bingrasp.env import BinGraspEnv
     from dgql_envs.wrappers import make_curriculum_env
 
-    if demos is None and shipped_demos is not None:
-        from dgql_envs.shipped import shipped_demos as shipped_path
-
-        demos = shipped_path(shipped_demos)
     return make_curriculum_env(
         BinGraspEnv,
         DEMO_ENV_ID,
         demos=demos,
+        shipped_demos=shipped_demos,
         curriculum_stage=curriculum_stage,
         num_stages=num_stages,
         replay_noise=replay_noise,
