@@ -4,6 +4,10 @@
 ``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
 ``DGQL/BinGrasp-v0`` with a progress bar (about 4 demos/s on one core).
 
+``to-minari SET DATASET_ID [--env-id ID]`` writes a demo set as a local Minari dataset and
+``from-minari DATASET_ID --out FILE`` reads one back (the ``minari`` extra; see
+:mod:`dgql_envs.minari_io`).
+
 Output goes where ``--out`` says; by default into the checkout's ``demos/`` folder when dgql runs
 from a source checkout, else into the working folder (never into the installed package).
 """
@@ -96,7 +100,30 @@ def main(argv: Sequence[str] | None = None) -> None:
     grasp.add_argument(
         "--out", type=_demo_file, default=None, help=f"file to write (default {default_dir}/bingrasp_N.npz)"
     )
+    to_minari = sub.add_parser("to-minari", help="write a demo set as a local Minari dataset (minari extra)")
+    to_minari.add_argument("demos", help="demo set file (a relative demos/NAME may name a shipped set)")
+    to_minari.add_argument("dataset_id", help="Minari dataset id, e.g. dgql/linegrid/expert-v0")
+    to_minari.add_argument("--env-id", default=None, help="env whose observations to store (default: the set's)")
+    to_minari.add_argument("--author", default=None)
+    to_minari.add_argument("--author-email", default=None)
+    to_minari.add_argument("--code-permalink", default=None)
+    from_minari = sub.add_parser("from-minari", help="read a local Minari dataset back as a demo set")
+    from_minari.add_argument("dataset_id", help="Minari dataset id")
+    from_minari.add_argument("--out", type=_demo_file, required=True, help="demo set file to write")
     args = parser.parse_args(argv)
+    if args.kind == "to-minari":
+        from dgql_envs.minari_io import export_minari
+
+        dataset = export_minari(
+            args.demos, args.dataset_id, env_id=args.env_id, author=args.author,
+            author_email=args.author_email, code_permalink=args.code_permalink,
+        )  # fmt: skip
+        print(f"wrote Minari dataset {dataset.id}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    if args.kind == "from-minari":
+        from dgql_envs.minari_io import import_minari
+
+        demo_set = import_minari(args.dataset_id)
+        print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {save_demos(demo_set, args.out)}")
     if args.kind == "bingrasp":
         if args.episodes < 1:
             parser.error(f"--episodes must be >= 1, got {args.episodes}")
