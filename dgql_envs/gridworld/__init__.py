@@ -28,13 +28,16 @@ def make_gridworld(
     num_stages: int | None = None,
     replay_noise: float = 0.0,
     max_replay_attempts: int = 10,
+    start_pool_size: int = 0,
+    fresh_replay_share: float = 0.25,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
     """Entry point of the gridworld ids (``"dgql_envs.gridworld:make_gridworld"``, a string, so specs serialise).
 
     Args:
         layout: a key of :data:`LAYOUTS`.
-        demos, shipped_demos, curriculum_stage, num_stages, replay_noise, max_replay_attempts: see
+        demos, shipped_demos, curriculum_stage, num_stages, replay_noise, max_replay_attempts,
+            start_pool_size, fresh_replay_share: see
             :func:`dgql_envs.wrappers.make_curriculum_env`.
         **env_kwargs: forwarded to the layout's class (``length`` for the line grid, ``render_mode``).
     """
@@ -50,6 +53,8 @@ def make_gridworld(
         num_stages=num_stages,
         replay_noise=replay_noise,
         max_replay_attempts=max_replay_attempts,
+        start_pool_size=start_pool_size,
+        fresh_replay_share=fresh_replay_share,
         **env_kwargs,
     )
 
