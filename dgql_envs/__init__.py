@@ -11,10 +11,16 @@ from typing import Any
 import gymnasium as gym
 
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
-from dgql_envs.gridworld import LAYOUTS, LineGridEnv, MazeGridEnv, RoomsGridEnv
+from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length
 from dgql_envs.shipped import resolve_demo_path, shipped_demos, shipped_demos_dir
-from dgql_envs.wrappers import DemoReplayCurriculum, SuccessFromReturn, make_curriculum_env, make_replay_env
+from dgql_envs.wrappers import (
+    DemoReplayCurriculum,
+    ReplaySettings,
+    SuccessFromReturn,
+    make_curriculum_env,
+    make_replay_env,
+)
 
 __version__ = "0.1.0"
 
@@ -45,14 +51,16 @@ GRIDWORLDS: dict[str, tuple[type[gym.Env[Any, Any]], int, str]] = {
     "DGQL/MazeGrid-v0": (MazeGridEnv, 120, "mazegrid.npz"),
 }
 
-# Entry points are strings and kwargs JSON, so that specs serialise (a Minari dataset stores its env's spec).
-for _layout, (_env_id, _env_cls) in LAYOUTS.items():
-    _limit, _demo_file = GRIDWORLDS[_env_id][1:]
-    _kwargs = {"layout": _layout}
-    gym.register(_env_id, "dgql_envs.gridworld:make_gridworld", kwargs=_kwargs, max_episode_steps=_limit)
+# One entry point for every id, a string with JSON kwargs, so that specs serialise (a Minari dataset
+# stores its env's spec) and the env class is imported only when the id is made.
+_ENTRY_POINT = "dgql_envs.wrappers:make_curriculum_env"
+
+for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
+    _kwargs = {"env_cls": f"{_env_cls.__module__}:{_env_cls.__name__}", "demo_env_id": _env_id}
+    gym.register(_env_id, _ENTRY_POINT, kwargs=_kwargs, max_episode_steps=_limit)
     gym.register(
         _env_id.replace("-v0", "Replay-v0"),
-        "dgql_envs.gridworld:make_gridworld",
+        _ENTRY_POINT,
         kwargs={**_kwargs, "shipped_demos": _demo_file},
         max_episode_steps=_limit,
     )
@@ -65,15 +73,14 @@ gym.register(id="DGQL/Guided-v0", entry_point="dgql_envs.guide:make_guide_env", 
 # gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
 # given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and
 # state ids share dynamics and demo sets; `...Replay-v0` load demos/bingrasp_100.npz by default.
-from dgql_envs.bingrasp import BINGRASP_IDS  # noqa: E402  (no robosuite import)
+from dgql_envs.bingrasp import BINGRASP_IDS, DEMO_ENV_ID  # noqa: E402  (no robosuite import)
 
 for _env_id, (_observation, _shipped) in BINGRASP_IDS.items():
+    _kwargs = {"env_cls": "dgql_envs.bingrasp.env:BinGraspEnv", "demo_env_id": DEMO_ENV_ID, "observation": _observation}
     gym.register(
-        id=_env_id,
-        entry_point="dgql_envs.bingrasp:make_bingrasp",
-        kwargs={"observation": _observation, "shipped_demos": _shipped},
+        _env_id, _ENTRY_POINT, kwargs={**_kwargs, "shipped_demos": _shipped} if _shipped else _kwargs,
         max_episode_steps=None,
-    )
+    )  # fmt: skip
 
 __all__ = [
     "DEMOS_DIR",
@@ -84,6 +91,7 @@ __all__ = [
     "DemoReplayCurriculum",
     "DemoSet",
     "EnvMaker",
+    "ReplaySettings",
     "SuccessFromReturn",
     "__version__",
     "default_num_stages",

@@ -29,18 +29,16 @@ the returned state), ``guide_steps_target`` (int, ``h_L``), ``replay_attempts`` 
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import math
 import os
-from typing import Any, Protocol, SupportsFloat
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.utils import seeding
 
 from dgql_envs.replay import positive_int, replay_length, validate_stage
-from dgql_envs.wrappers import CurriculumStages
+from dgql_envs.wrappers import CurriculumStages, Observed, curriculum_on_id
 
 
 class GuidePolicy(Protocol):
@@ -128,6 +126,9 @@ class GuidePolicyCurriculum(CurriculumStages):
         18
     """
 
+    #: A guide episode starts from a plain seeded reset; the env keeps the noise that seed gives.
+    _reseed_env_at_start = False
+
     def __init__(
         self,
         env: gym.Env[Any, Any],
@@ -144,11 +145,9 @@ class GuidePolicyCurriculum(CurriculumStages):
             raise TypeError(
                 f"guide must have an SB3-style predict(obs, deterministic=...), got {type(guide).__name__}"
             )
-        if max_guide_attempts < 1:
-            raise ValueError(f"max_guide_attempts must be >= 1, got {max_guide_attempts}")
         self.guide = guide
         self.deterministic_guide = bool(deterministic_guide)
-        self.max_guide_attempts = int(max_guide_attempts)
+        self.max_guide_attempts = self.max_attempts = positive_int("max_guide_attempts", max_guide_attempts)
         if guide_horizon is None:
             guide_horizon = measure_guide_horizon(env, guide, n_episodes=horizon_episodes)
         if (
@@ -163,67 +162,33 @@ class GuidePolicyCurriculum(CurriculumStages):
         self._stage = validate_stage(
             self.num_stages - 1 if curriculum_stage is None else curriculum_stage, self.num_stages
         )
-        self.total_replay_steps = 0
-        self._rng, _ = seeding.np_random()
-        base = env.unwrapped
-        replay_step, observe = getattr(base, "replay_step", None), getattr(base, "observe", None)
-        self._replay_step = replay_step if replay_step is not None and observe is not None else None
-        self._observe = observe
+        self._init_loop()
 
     def guide_steps(self, stage: int | None = None) -> int:
         """``h_L``: guide steps at ``stage`` (default: the current one)."""
         return replay_length(self.guide_horizon, self._stage if stage is None else stage, self.num_stages)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        if seed is not None:
-            self._rng, _ = seeding.np_random(seed)
-        episode_seed = int(self._rng.integers(2**31 - 1))
-        target = steps = self.guide_steps()
-        replay_steps = 0
-        ended = False
-        for attempt in range(1, self.max_guide_attempts + 1):  # noqa: B007  (read after the loop)
-            obs, info = self.env.reset(seed=episode_seed, options=options)
-            ended, taken = False, 0
-            for _ in range(steps):
-                action, _ = self.guide.predict(obs, deterministic=self.deterministic_guide)
-                ended, obs, info = self._guide_step(action)
-                taken += 1
-                if ended:
-                    break
-            replay_steps += taken
-            if not ended:
+    def _choose_episode(self) -> tuple[int, np.ndarray | None, int]:
+        return int(self._rng.integers(2**31 - 1)), None, self.guide_steps()
+
+    def _run_prefix(self, steps: int, observed: Observed) -> tuple[bool, int, Observed]:
+        assert observed is not None  # a plain reset builds the observation the guide acts on
+        ended, taken = False, 0
+        for _ in range(steps):
+            action, _ = self.guide.predict(observed[0], deterministic=self.deterministic_guide)
+            ended, observed = self._replay_or_step(action, need_obs=True)
+            assert observed is not None
+            taken += 1
+            if ended:
                 break
-            # Stop one step before where this attempt ended; same seed, so a deterministic guide retraces it.
-            steps = taken - 1
-        fallback = ended
-        if fallback:
-            obs, info = self.env.reset(seed=episode_seed, options=options)
-            steps = 0
-        self.total_replay_steps += replay_steps
-        info = dict(info)
-        info.update(
-            curriculum_stage=self._stage,
-            replay_steps=replay_steps,
-            guide_steps=steps,
-            guide_steps_target=target,
-            replay_attempts=attempt,
-            replay_fallback=fallback,
-        )
-        return obs, info
+        return ended, taken, observed
 
-    def _guide_step(self, action: Any) -> tuple[bool, Any, dict[str, Any]]:
-        if self._replay_step is not None:
-            assert self._observe is not None
-            terminated, truncated = self._replay_step(action)
-            obs, info = self._observe()
-            return bool(terminated or truncated), obs, info
-        obs, _reward, terminated, truncated, info = self.env.step(action)
-        return bool(terminated or truncated), obs, info
+    def _retry_steps(self, steps: int, taken: int) -> int:
+        # Stop one step before where this attempt ended; same seed, so a deterministic guide retraces it.
+        return taken - 1
 
-    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        return self.env.step(action)
+    def _episode_info(self, steps: int, target: int) -> dict[str, Any]:
+        return {"guide_steps": steps, "guide_steps_target": target}
 
 
 def make_guide_env(
@@ -255,15 +220,12 @@ def make_guide_env(
     """
     if isinstance(guide, (str, os.PathLike)):
         guide = load_guide(guide, guide_algo)
-    spec = gym.spec(env_id)
-    limit = spec.max_episode_steps
-    if max_episode_steps is not None:
-        limit = positive_int("max_episode_steps", max_episode_steps)
-    inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
-    env: gym.Env[Any, Any] = GuidePolicyCurriculum(
-        inner, guide, guide_horizon=guide_horizon, curriculum_stage=curriculum_stage, num_stages=num_stages,
-        deterministic_guide=deterministic_guide,
-    )  # fmt: skip
-    if limit is not None:
-        env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)
-    return env
+    policy: GuidePolicy = guide
+
+    def wrap(inner: gym.Env[Any, Any]) -> CurriculumStages:
+        return GuidePolicyCurriculum(
+            inner, policy, guide_horizon=guide_horizon, curriculum_stage=curriculum_stage, num_stages=num_stages,
+            deterministic_guide=deterministic_guide,
+        )  # fmt: skip
+
+    return curriculum_on_id(env_id, wrap, max_episode_steps, env_kwargs)

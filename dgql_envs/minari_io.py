@@ -33,7 +33,7 @@ from gymnasium import spaces
 
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos
 from dgql_envs.shipped import resolve_demo_path
-from dgql_envs.wrappers import DemoSource
+from dgql_envs.wrappers import DemoSource, observation_at, reset_to_start
 
 if TYPE_CHECKING:
     from minari import MinariDataset
@@ -78,12 +78,8 @@ def _replay(
     env: gym.Env[Any, Any], demo: Demo, index: int, env_id: str
 ) -> tuple[list[Any], list[bool], list[bool], list[bool]]:
     """Zero-noise replay of ``demo`` from its start: observations, terminations, truncations, successes."""
-    obs, info = env.reset(seed=demo.reset_seed)
-    base = env.unwrapped
-    restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
-    if demo.initial_state is not None and restore is not None and observe is not None:
-        restore(demo.initial_state)
-        obs, info = observe()
+    observed = reset_to_start(env, demo.reset_seed, demo.initial_state)
+    obs, info = observation_at(env, observed)
     observations, terminations, truncations, rewards = [obs], [], [], []
     successes = [bool(info.get("is_success", False))]
     terminated = truncated = False

@@ -47,9 +47,11 @@ Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``demo_index`
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import inspect
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -57,7 +59,7 @@ import numpy as np
 from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 
-from dgql_envs.demos import Demo, DemoSet, load_demos
+from dgql_envs.demos import DemoSet, load_demos
 from dgql_envs.replay import (
     default_num_stages,
     finite_number,
@@ -72,11 +74,120 @@ from dgql_envs.start_pool import StartPool, validate_pool_settings
 
 DemoSource = DemoSet | str | os.PathLike[str]
 
+#: What a curriculum wrapper returns from reaching a state: its ``(obs, info)``, or ``None`` where
+#: the state was reached without building an observation (restored, replayed without rendering).
+Observed = tuple[Any, dict[str, Any]] | None
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """The settings of a demo-replay curriculum, validated once and carried through the factories.
+
+    ``gym.make("DGQL/LineGridReplay-v0", replay_noise=0.1)`` and :func:`make_curriculum_env` take
+    them as keyword arguments; :class:`DemoReplayCurriculum` and :func:`make_replay_env` take one
+    ``ReplaySettings``.
+
+    Attributes:
+        curriculum_stage: stage ``L`` in ``[0, K - 1]``; ``None`` starts at ``K - 1`` (the paper's start).
+        num_stages: ``K``; ``None`` means one more than the longest demo (paper A.1.1).
+        replay_noise: Discrete actions: chance of a random action (in ``[0, 1]``); Box actions:
+            Gaussian std. Finite and >= 0.
+        max_replay_attempts: replays tried before falling back to the demo start (see module doc).
+        start_pool_size: opt-in start-state reuse: replay end states kept per stage (0 = off, the paper).
+        fresh_replay_share: with a full pool, the chance that a reset replays afresh instead of restoring.
+    """
+
+    curriculum_stage: int | None = None
+    num_stages: int | None = None
+    replay_noise: float = 0.0
+    max_replay_attempts: int = 10
+    start_pool_size: int = 0
+    fresh_replay_share: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.num_stages is not None:
+            validate_stage(0, self.num_stages)  # rejects a bad num_stages with a clear message
+        if self.curriculum_stage is not None and (
+            isinstance(self.curriculum_stage, bool) or not isinstance(self.curriculum_stage, (int, np.integer))
+        ):
+            raise TypeError(f"curriculum_stage must be an integer or None, got {self.curriculum_stage!r}")
+        pool_size, share = validate_pool_settings(self.start_pool_size, self.fresh_replay_share)
+        object.__setattr__(self, "replay_noise", finite_number("replay_noise", self.replay_noise, low=0.0))
+        object.__setattr__(self, "max_replay_attempts", positive_int("max_replay_attempts", self.max_replay_attempts))
+        object.__setattr__(self, "start_pool_size", pool_size)
+        object.__setattr__(self, "fresh_replay_share", share)
+
+
+def reset_to_start(
+    env: gym.Env[Any, Any],
+    seed: int,
+    initial_state: np.ndarray | None = None,
+    options: dict[str, Any] | None = None,
+    scene_only: bool = False,
+) -> Observed:
+    """Put ``env`` at an episode start: ``reset(seed=seed)``, then ``restore_state(initial_state)`` if given.
+
+    The one "go to the demo's start" of dgql: the replay wrapper, the guide wrapper, the demo
+    buffers and the Minari export all use it. The env's own generator is left as the seed made it,
+    so a zero-noise replay reproduces a recorded demo exactly (:class:`DemoReplayCurriculum` then
+    reseeds it for fresh env noise per episode).
+
+    Args:
+        env: the env (no curriculum wrapper), with the optional protocol of the module doc.
+        seed: the reset seed that rebuilds the start's scene.
+        initial_state: exact simulator state to restore after the reset (``env.unwrapped.restore_state``;
+            ignored by an env without it).
+        options: reset options.
+        scene_only: use ``env.unwrapped.reset_scene`` where there is one: the same reset without
+            building an observation (only valid when nothing wraps the base env).
+
+    Returns:
+        The ``(obs, info)`` of the start, or ``None`` where none was built (build it with ``observe()``).
+    """
+    base = env.unwrapped
+    reset_scene = getattr(base, "reset_scene", None) if scene_only else None
+    restore = getattr(base, "restore_state", None)
+    observed: Observed
+    if reset_scene is not None:
+        reset_scene(seed=seed, options=options)
+        observed = None
+    else:
+        observed = env.reset(seed=seed, options=options)
+    if initial_state is not None and restore is not None:
+        restore(initial_state)
+        observed = None
+    return observed
+
+
+def observation_at(env: gym.Env[Any, Any], observed: Observed) -> tuple[Any, dict[str, Any]]:
+    """``observed``, or where the state was reached without one, ``env.unwrapped.observe()``."""
+    if observed is not None:
+        return observed
+    observe = getattr(env.unwrapped, "observe", None)
+    if observe is None:
+        raise TypeError(
+            f"{type(env.unwrapped).__name__} restores states but has no observe() to read the state reached"
+        )
+    return observe()  # type: ignore[no-any-return]
+
 
 class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
-    """The stage interface every curriculum wrapper shares, which :class:`~dgql_sb3.CurriculumCallback` drives.
+    """The base of every curriculum wrapper: the stage interface and the reset loop (a template method).
 
-    Subclasses set ``num_stages``, ``_stage`` and ``total_replay_steps`` and do their work in ``reset()``.
+    :meth:`reset` owns what every curriculum shares (paper, Algorithm 1, lines 5-12): seeding,
+    going to the episode's start, running the prefix, retrying a prefix that ends the episode, the
+    fallback to the start, the step counters and the info keys. A subclass supplies what is its own:
+
+    - :meth:`_choose_episode`: where this episode starts and how long its prefix is;
+    - :meth:`_run_prefix`: run ``steps`` prefix actions (a noisy demo replay, a guide rollout);
+    - optionally :meth:`_retry_steps`, :meth:`_episode_info`, :meth:`_reuse_start`, :meth:`_start_reached`.
+
+    Subclasses set ``num_stages``, ``_stage``, ``max_attempts`` and ``_reseed_env_at_start`` in
+    ``__init__`` and call :meth:`_init_loop`. :class:`~dgql_sb3.CurriculumCallback` drives the stage.
+
+    Info keys of every ``reset()``: ``curriculum_stage`` (int), ``replay_steps`` (int, prefix steps
+    this reset, failed attempts included), ``replay_attempts`` (int), ``replay_fallback`` (bool),
+    plus the subclass's own.
     """
 
     num_stages: int
@@ -84,6 +195,20 @@ class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
     total_replay_steps: int
     #: Resets that restored a pooled start instead of replaying (0 where there is no start reuse).
     total_restored_starts: int = 0
+    #: Prefix attempts per reset before the fallback to the start.
+    max_attempts: int
+    #: Whether the env's generator is reseeded from the wrapper's after reaching the start.
+    _reseed_env_at_start: bool
+    #: Whether the start may be reached with ``reset_scene`` (no observation built).
+    _scene_only: bool = False
+
+    def _init_loop(self) -> None:
+        """Set up what the reset loop needs: counters, the generator and the env's protocol methods."""
+        self.total_replay_steps = 0
+        self._rng, _ = seeding.np_random()
+        base = self.env.unwrapped
+        self._observe = getattr(base, "observe", None)
+        self._replay_step = getattr(base, "replay_step", None)
 
     @property
     def spec(self) -> EnvSpec | None:  # type: ignore[override]
@@ -100,6 +225,89 @@ class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
         """Set the stage used from the next reset on; raises ``ValueError`` outside ``[0, K - 1]``."""
         self._stage = validate_stage(stage, self.num_stages)
 
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng, _ = seeding.np_random(seed)
+        reused = self._reuse_start()
+        if reused is not None:
+            return reused
+        start_seed, start_state, target = self._choose_episode()
+        steps, replay_steps, ended, attempt = target, 0, False, 0
+        observed: Observed = None
+        while attempt < self.max_attempts:
+            attempt += 1
+            observed = self._go_to_start(start_seed, start_state, options)
+            ended, taken, observed = self._run_prefix(steps, observed)
+            replay_steps += taken
+            if not ended:
+                break
+            steps = self._retry_steps(steps, taken)
+        if ended:  # every attempt ended the episode: start from the start itself
+            observed = self._go_to_start(start_seed, start_state, options)
+            steps = 0
+        if observed is None:  # the state was reached without building its observation: build it once
+            assert self._observe is not None
+            observed = self._observe()
+        obs, info = observed[0], dict(observed[1])
+        self.total_replay_steps += replay_steps
+        self._start_reached(steps, ended)
+        info.update(
+            curriculum_stage=self._stage,
+            replay_steps=replay_steps,
+            replay_attempts=attempt,
+            replay_fallback=ended,
+            **self._episode_info(steps, target),
+        )
+        return obs, info
+
+    def _go_to_start(self, seed: int, state: np.ndarray | None, options: dict[str, Any] | None) -> Observed:
+        observed = reset_to_start(self.env, seed, state, options, scene_only=self._scene_only)
+        if self._reseed_env_at_start:
+            # The seed above rebuilt the start's scene; the rest of the episode gets fresh env noise.
+            self.env.unwrapped.np_random = np.random.default_rng(self._rng.integers(2**63))
+        return observed
+
+    def _choose_episode(self) -> tuple[int, np.ndarray | None, int]:
+        """This episode's start (reset seed, exact state or ``None``) and prefix length; draws from ``self._rng``."""
+        raise NotImplementedError
+
+    def _run_prefix(self, steps: int, observed: Observed) -> tuple[bool, int, Observed]:
+        """Run up to ``steps`` prefix actions from the start reached (``observed``).
+
+        Returns:
+            Whether the episode ended, the number of steps taken (the ending one included) and the
+            state reached as :data:`Observed`.
+        """
+        raise NotImplementedError
+
+    def _retry_steps(self, steps: int, taken: int) -> int:
+        """Prefix length of the next attempt after one that ended the episode at step ``taken``."""
+        return steps
+
+    def _episode_info(self, steps: int, target: int) -> dict[str, Any]:
+        """The subclass's own info keys for a reset whose prefix ran ``steps`` of ``target`` steps."""
+        return {}
+
+    def _reuse_start(self) -> tuple[Any, dict[str, Any]] | None:
+        """A start reused without running a prefix, or ``None`` (the default: always run one)."""
+        return None
+
+    def _start_reached(self, steps: int, fallback: bool) -> None:
+        """Called once the episode's start is reached, after the attempts."""
+
+    def _replay_or_step(self, action: Any, need_obs: bool) -> tuple[bool, Observed]:
+        """One prefix action: ``replay_step`` where the env has it (no observation built), else ``step``."""
+        if self._replay_step is not None and self._observe is not None:
+            terminated, truncated = self._replay_step(action)
+            return bool(terminated or truncated), self._observe() if need_obs else None
+        obs, _reward, terminated, truncated, info = self.env.step(action)
+        return bool(terminated or truncated), (obs, info)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        return self.env.step(action)
+
 
 class DemoReplayCurriculum(CurriculumStages):
     """Noisy partial replay of demonstrations at every reset, at a settable curriculum stage.
@@ -108,15 +316,10 @@ class DemoReplayCurriculum(CurriculumStages):
         env: the env to wrap; it must not have a ``TimeLimit`` inside (put one outside).
         demos: a :class:`~dgql_envs.demos.DemoSet` or the path of a demo file (a relative path is
             resolved by :func:`dgql_envs.shipped.resolve_demo_path`: working folder, then shipped sets).
-        curriculum_stage: stage ``L`` in ``[0, K - 1]``; ``None`` starts at ``K - 1`` (the paper's start).
-        num_stages: ``K``; ``None`` means one more than the longest demo (paper A.1.1).
-        replay_noise: Discrete actions: chance of a random action; Box actions: Gaussian std.
-        max_replay_attempts: replays tried before falling back to the demo start (see module doc).
+        settings: stage, number of stages, noise, attempts and start reuse (:class:`ReplaySettings`).
         env_id: the id the env was made from, checked against the demo set's (``None`` skips).
         env_kwargs: the env's constructor kwargs, checked against the set's recorded ones.
         ignored_kwargs: constructor kwargs that do not change dynamics (skipped in that check).
-        start_pool_size: opt-in start-state reuse: replay end states kept per stage (0 = off, the paper).
-        fresh_replay_share: with a full pool, the chance that a reset replays afresh instead of restoring.
 
     Example:
         >>> import gymnasium as gym, dgql_envs
@@ -124,62 +327,62 @@ class DemoReplayCurriculum(CurriculumStages):
         >>> obs, info = env.reset(seed=0)
         >>> info["curriculum_stage"], info["replay_steps"]
         (5, 4)
+        >>> wrapper = DemoReplayCurriculum(gym.make("DGQL/LineGrid-v0").unwrapped, "demos/linegrid.npz",
+        ...                                ReplaySettings(curriculum_stage=19, replay_noise=0.1))
+        >>> wrapper.reset(seed=0)[1]["replay_steps"]
+        18
     """
+
+    _reseed_env_at_start = True
 
     def __init__(
         self,
         env: gym.Env[Any, Any],
         demos: DemoSource,
-        curriculum_stage: int | None = None,
-        num_stages: int | None = None,
-        replay_noise: float = 0.0,
-        max_replay_attempts: int = 10,
+        settings: ReplaySettings | None = None,
         env_id: str | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
         ignored_kwargs: Sequence[str] = ("render_mode",),
-        start_pool_size: int = 0,
-        fresh_replay_share: float = 0.25,
     ) -> None:
         super().__init__(env)
-        replay_noise = finite_number("replay_noise", replay_noise, low=0.0)
-        if isinstance(env.action_space, gym.spaces.Discrete) and replay_noise > 1:
-            raise ValueError(f"for Discrete actions replay_noise is a probability in [0, 1], got {replay_noise}")
-        if max_replay_attempts < 1:
-            raise ValueError(f"max_replay_attempts must be >= 1, got {max_replay_attempts}")
+        settings = ReplaySettings() if settings is None else settings
+        if not isinstance(settings, ReplaySettings):
+            raise TypeError(f"settings must be a ReplaySettings, got {type(settings).__name__}")
+        if isinstance(env.action_space, gym.spaces.Discrete) and settings.replay_noise > 1:
+            raise ValueError(
+                f"for Discrete actions replay_noise is a probability in [0, 1], got {settings.replay_noise}"
+            )
+        self.settings = settings
         self.demos = load_demos(resolve_demo_path(demos))
         self.demos.check_compatible(env_id, env.action_space, env_kwargs, ignored_kwargs)
-        self.num_stages = default_num_stages(self.demos.lengths) if num_stages is None else num_stages
-        validate_stage(0, self.num_stages)  # rejects a bad num_stages with a clear message
-        self._stage = validate_stage(
-            self.num_stages - 1 if curriculum_stage is None else curriculum_stage, self.num_stages
-        )
-        self.replay_noise = float(replay_noise)
-        self.max_replay_attempts = int(max_replay_attempts)
-        self.total_replay_steps = 0
-        self._rng, _ = seeding.np_random()
+        self.num_stages = default_num_stages(self.demos.lengths) if settings.num_stages is None else settings.num_stages
+        validate_stage(0, self.num_stages)
+        stage = self.num_stages - 1 if settings.curriculum_stage is None else settings.curriculum_stage
+        self._stage = validate_stage(stage, self.num_stages)
+        self.replay_noise = settings.replay_noise
+        self.max_replay_attempts = self.max_attempts = settings.max_replay_attempts
+        self._init_loop()
         base = env.unwrapped
         self._restore_state = getattr(base, "restore_state", None)
-        self._replay_step = getattr(base, "replay_step", None)
-        self._observe = getattr(base, "observe", None)
         # Only straight around the base env may the wrapper call it past the wrappers in between.
-        self._reset_scene = getattr(base, "reset_scene", None) if env is base else None
-        if (self._restore_state or self._replay_step or self._reset_scene) and self._observe is None:
+        self._scene_only = env is base and getattr(base, "reset_scene", None) is not None
+        if (self._restore_state or self._replay_step or self._scene_only) and self._observe is None:
             raise TypeError(
                 f"{type(base).__name__} defines restore_state/replay_step/reset_scene but no observe(); "
                 "the wrapper needs observe() to read the state reached"
             )
-        start_pool_size, fresh_replay_share = validate_pool_settings(start_pool_size, fresh_replay_share)
         self._capture_state = getattr(base, "capture_state", None)
         self.start_pool: StartPool | None = None
-        if start_pool_size > 0:
+        if settings.start_pool_size > 0:
             if self._capture_state is None or self._restore_state is None or self._observe is None:
                 raise TypeError(
-                    f"start_pool_size={start_pool_size} needs an env that can capture and restore its exact state "
-                    f"(capture_state, restore_state and observe on env.unwrapped); {type(base).__name__} lacks "
-                    "them: use start_pool_size=0 (one fresh replay per reset)"
+                    f"start_pool_size={settings.start_pool_size} needs an env that can capture and restore its "
+                    f"exact state (capture_state, restore_state and observe on env.unwrapped); "
+                    f"{type(base).__name__} lacks them: use start_pool_size=0 (one fresh replay per reset)"
                 )
-            self.start_pool = StartPool(start_pool_size, fresh_replay_share)
+            self.start_pool = StartPool(settings.start_pool_size, settings.fresh_replay_share)
         self.total_restored_starts = 0
+        self._demo_index = 0
 
     def set_curriculum_stage(self, stage: int) -> None:
         """Set the stage used from the next reset on (a new stage empties the start pool)."""
@@ -188,49 +391,33 @@ class DemoReplayCurriculum(CurriculumStages):
             self.start_pool.clear()
         self._stage = stage
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        if seed is not None:
-            self._rng, _ = seeding.np_random(seed)
-        if self.start_pool is not None and not self.start_pool.wants_fresh_replay(self._rng):
-            return self._restore_pooled_start()
-        index = int(self._rng.integers(len(self.demos)))
-        demo = self.demos[index]
-        steps = replay_length(len(demo), self._stage, self.num_stages)
-        replay_steps = attempts = 0
-        while attempts < self.max_replay_attempts:
-            attempts += 1
-            observed = self._reset_to_start(demo, options)
-            ended = False
-            for action in demo.actions[:steps]:
-                replay_steps += 1
-                noisy = noisy_action(action, self.action_space, self.replay_noise, self._rng)
-                ended, observed = self._replay_one(noisy)
-                if ended:
-                    break
-            if not ended:
+    def _choose_episode(self) -> tuple[int, np.ndarray | None, int]:
+        self._demo_index = int(self._rng.integers(len(self.demos)))
+        demo = self.demos[self._demo_index]
+        return demo.reset_seed, demo.initial_state, replay_length(len(demo), self._stage, self.num_stages)
+
+    def _run_prefix(self, steps: int, observed: Observed) -> tuple[bool, int, Observed]:
+        ended, taken = False, 0
+        for action in self.demos[self._demo_index].actions[:steps]:
+            taken += 1
+            noisy = noisy_action(action, self.action_space, self.replay_noise, self._rng)
+            ended, observed = self._replay_or_step(noisy, need_obs=False)
+            if ended:
                 break
-        fallback = ended
-        if fallback:
-            observed = self._reset_to_start(demo, options)
-        if observed is None:  # the state was reached without building its observation: build it once
-            assert self._observe is not None
-            observed = self._observe()
-        obs, info = observed[0], dict(observed[1])
-        self.total_replay_steps += replay_steps
+        return ended, taken, observed
+
+    def _episode_info(self, steps: int, target: int) -> dict[str, Any]:
+        return {"demo_index": self._demo_index, "restored_start": False}
+
+    def _reuse_start(self) -> tuple[Any, dict[str, Any]] | None:
+        if self.start_pool is None or self.start_pool.wants_fresh_replay(self._rng):
+            return None
+        return self._restore_pooled_start()
+
+    def _start_reached(self, steps: int, fallback: bool) -> None:
         if self.start_pool is not None and not fallback and steps > 0:
             assert self._capture_state is not None
-            self.start_pool.add(self._capture_state(), index)
-        info.update(
-            curriculum_stage=self._stage,
-            demo_index=index,
-            replay_steps=replay_steps,
-            replay_attempts=attempts,
-            replay_fallback=fallback,
-            restored_start=False,
-        )
-        return obs, info
+            self.start_pool.add(self._capture_state(), self._demo_index)
 
     def _restore_pooled_start(self) -> tuple[Any, dict[str, Any]]:
         """Start the episode from a pooled replay end state: no replay, one observation built."""
@@ -251,31 +438,6 @@ class DemoReplayCurriculum(CurriculumStages):
         )
         return obs, info
 
-    def _reset_to_start(self, demo: Demo, options: dict[str, Any] | None) -> tuple[Any, dict[str, Any]] | None:
-        """Put the env at the demo's start; its (obs, info), or None where none was built."""
-        observed: tuple[Any, dict[str, Any]] | None
-        if self._reset_scene is not None:
-            self._reset_scene(seed=demo.reset_seed, options=options)
-            observed = None
-        else:
-            observed = self.env.reset(seed=demo.reset_seed, options=options)
-        if demo.initial_state is not None and self._restore_state is not None:
-            self._restore_state(demo.initial_state)
-            observed = None
-        # The seed above rebuilt the demo's scene; the rest of the episode gets fresh env noise.
-        self.env.unwrapped.np_random = np.random.default_rng(self._rng.integers(2**63))
-        return observed
-
-    def _replay_one(self, action: Any) -> tuple[bool, tuple[Any, dict[str, Any]] | None]:
-        if self._replay_step is not None:
-            terminated, truncated = self._replay_step(action)
-            return bool(terminated or truncated), None
-        obs, _reward, terminated, truncated, info = self.env.step(action)
-        return bool(terminated or truncated), (obs, info)
-
-    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        return self.env.step(action)
-
 
 def effective_kwargs(env_cls: type, kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """The constructor kwargs ``env_cls(**kwargs)`` ends up with, defaults filled in."""
@@ -284,9 +446,19 @@ def effective_kwargs(env_cls: type, kwargs: Mapping[str, Any]) -> dict[str, Any]
     return {k: v for k, v in bound.arguments.items() if k != "self"}
 
 
+def _env_class(env_cls: type[gym.Env[Any, Any]] | str) -> type[gym.Env[Any, Any]]:
+    """``env_cls`` itself, or the class a ``"module:Class"`` string names (imported now, not at registration)."""
+    if not isinstance(env_cls, str):
+        return env_cls
+    module_name, _, class_name = env_cls.partition(":")
+    if not class_name:
+        raise ValueError(f"env_cls must be a class or 'module:Class', got {env_cls!r}")
+    return getattr(importlib.import_module(module_name), class_name)  # type: ignore[no-any-return]
+
+
 def make_curriculum_env(
-    env_cls: type[gym.Env[Any, Any]],
-    env_id: str,
+    env_cls: type[gym.Env[Any, Any]] | str,
+    demo_env_id: str,
     demos: DemoSource | None = None,
     shipped_demos: str | None = None,
     curriculum_stage: int | None = None,
@@ -299,71 +471,99 @@ def make_curriculum_env(
 ) -> gym.Env[Any, Any]:
     """Entry point of the registered ids: ``env_cls(**env_kwargs)``, wrapped when there are demos.
 
-    ``demos`` (a set or a path) wins over ``shipped_demos`` (the name of a shipped set, the default
-    of the ``...Replay-v0`` ids). ``env_kwargs`` are forwarded to ``env_cls`` only. Without demos the
-    curriculum kwargs must stay at their defaults (there is nothing to replay).
+    Registered as ``"dgql_envs.wrappers:make_curriculum_env"`` with ``env_cls`` as a ``"module:Class"``
+    string, so that specs serialise and robosuite is imported only when a BinGrasp id is made.
+
+    Args:
+        env_cls: the env class, or ``"module:Class"``.
+        demo_env_id: the id demo sets for this env are recorded under (checked on load).
+        demos: a demo set or path; wins over ``shipped_demos``.
+        shipped_demos: the name of a shipped set (the default of the ``...Replay-v0`` ids).
+        curriculum_stage, num_stages, replay_noise, max_replay_attempts, start_pool_size,
+            fresh_replay_share: the fields of :class:`ReplaySettings`.
+        **env_kwargs: forwarded to ``env_cls`` only.
+
+    Without demos the curriculum settings must stay at their defaults (there is nothing to replay).
     """
+    settings = ReplaySettings(
+        curriculum_stage, num_stages, replay_noise, max_replay_attempts, start_pool_size, fresh_replay_share
+    )
     if demos is None and shipped_demos is not None:
         demos = shipped_demo_path(shipped_demos)
-    env = env_cls(**env_kwargs)
+    env_class = _env_class(env_cls)
+    env = env_class(**env_kwargs)
     if demos is None:
-        if curriculum_stage is not None or num_stages is not None:
+        if settings != ReplaySettings():
+            changed = [f.name for f in dataclasses.fields(settings) if getattr(settings, f.name) != f.default]
             raise ValueError(
-                f"{env_id}: curriculum_stage/num_stages need demos=...; pass a demo file or DemoSet"
+                f"{demo_env_id}: {', '.join(changed)} need demos=...; pass a demo file or DemoSet"
             )
         return env
-    ignored = ("render_mode", *getattr(env_cls, "DEMO_IGNORED_KWARGS", ()))
+    ignored = ("render_mode", *getattr(env_class, "DEMO_IGNORED_KWARGS", ()))
     return DemoReplayCurriculum(
         env,
         demos,
-        curriculum_stage=curriculum_stage,
-        num_stages=num_stages,
-        replay_noise=replay_noise,
-        max_replay_attempts=max_replay_attempts,
-        env_id=env_id,
-        env_kwargs=effective_kwargs(env_cls, env_kwargs),
+        settings,
+        env_id=demo_env_id,
+        env_kwargs=effective_kwargs(env_class, env_kwargs),
         ignored_kwargs=ignored,
-        start_pool_size=start_pool_size,
-        fresh_replay_share=fresh_replay_share,
     )
 
 
-def make_replay_env(
+def curriculum_on_id(
     env_id: str,
-    demos: DemoSource,
-    curriculum_stage: int | None = None,
-    num_stages: int | None = None,
-    replay_noise: float = 0.0,
+    wrap: Callable[[gym.Env[Any, Any]], CurriculumStages],
     max_episode_steps: int | None = None,
-    start_pool_size: int = 0,
-    fresh_replay_share: float = 0.25,
-    **env_kwargs: Any,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> gym.Env[Any, Any]:
-    """Any registered Gymnasium id (e.g. ``"FrozenLake-v1"``) with noisy partial demo replay.
+    """``gym.make(env_id, **env_kwargs)`` with a curriculum wrapper inside and the id's ``TimeLimit`` outside.
 
-    The id's own ``TimeLimit`` is moved outside the replay wrapper so that replayed steps do not
-    count against it. ``env_kwargs`` go to ``gym.make``. Demos must come from the same id and
-    kwargs, and the env's ``reset(seed=...)`` must reproduce a demo's start.
+    The prefix steps happen inside ``reset()``, so a ``TimeLimit`` outside the wrapper does not
+    count them. :func:`make_replay_env` and :func:`dgql_envs.guide.make_guide_env` use it.
+
+    Args:
+        env_id: any registered id.
+        wrap: builds the curriculum wrapper around the env made without its time limit.
+        max_episode_steps: the time limit outside; ``None``: the id's own.
+        env_kwargs: forwarded to ``gym.make``.
     """
     spec = gym.spec(env_id)
     limit = spec.max_episode_steps
     if max_episode_steps is not None:
         limit = positive_int("max_episode_steps", max_episode_steps)
-    inner = gym.make(dataclasses.replace(spec, max_episode_steps=None), **env_kwargs)
-    env: gym.Env[Any, Any] = DemoReplayCurriculum(
-        inner,
-        demos,
-        curriculum_stage=curriculum_stage,
-        num_stages=num_stages,
-        replay_noise=replay_noise,
-        env_id=spec.id,
-        env_kwargs={**spec.kwargs, **env_kwargs},
-        start_pool_size=start_pool_size,
-        fresh_replay_share=fresh_replay_share,
-    )
+    env: gym.Env[Any, Any] = wrap(gym.make(dataclasses.replace(spec, max_episode_steps=None), **(env_kwargs or {})))
     if limit is not None:
         env = gym.wrappers.TimeLimit(env, max_episode_steps=limit)
     return env
+
+
+def make_replay_env(
+    env_id: str,
+    demos: DemoSource,
+    settings: ReplaySettings | None = None,
+    max_episode_steps: int | None = None,
+    **env_kwargs: Any,
+) -> gym.Env[Any, Any]:
+    """Any registered Gymnasium id (e.g. ``"FrozenLake-v1"``) with noisy partial demo replay.
+
+    The id's own ``TimeLimit`` is moved outside the replay wrapper so that replayed steps do not
+    count against it. ``settings`` (a :class:`ReplaySettings`) are the curriculum's; ``env_kwargs``
+    go to ``gym.make``. Demos must come from the same id and kwargs, and the env's
+    ``reset(seed=...)`` must reproduce a demo's start.
+
+    Example:
+        >>> env = make_replay_env("DGQL/LineGrid-v0", "demos/linegrid.npz", ReplaySettings(curriculum_stage=0))
+        >>> env.reset(seed=0)[1]["replay_steps"]
+        0
+    """
+    spec = gym.spec(env_id)
+
+    def wrap(inner: gym.Env[Any, Any]) -> CurriculumStages:
+        return DemoReplayCurriculum(
+            inner, demos, settings, env_id=spec.id, env_kwargs={**spec.kwargs, **env_kwargs}
+        )
+
+    return curriculum_on_id(env_id, wrap, max_episode_steps, env_kwargs)
 
 
 class SuccessFromReturn(gym.Wrapper[Any, Any, Any, Any]):

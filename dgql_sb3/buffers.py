@@ -38,7 +38,7 @@ import dgql_envs  # noqa: F401  (registers the DGQL ids the demos were recorded 
 from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
 from dgql_envs.replay import finite_number
 from dgql_envs.shipped import resolve_demo_path
-from dgql_envs.wrappers import DemoSource
+from dgql_envs.wrappers import DemoSource, observation_at, reset_to_start
 
 
 @dataclass(frozen=True)
@@ -75,9 +75,9 @@ def demo_transitions(
 ) -> DemoTransitions:
     """Replay every demo with zero noise through the env and return its transitions.
 
-    Each demo starts from ``env.reset(seed=demo.reset_seed)`` (then ``restore_state`` of its exact
-    initial state where the env supports it), exactly as it was recorded; the env's time limit is
-    lifted for the replay.
+    Each demo starts where :func:`dgql_envs.wrappers.reset_to_start` puts it (the replay wrapper's
+    own code: ``env.reset(seed=demo.reset_seed)``, then ``restore_state`` of its exact initial state
+    where the env supports it), exactly as it was recorded; the env's time limit is lifted for the replay.
 
     Args:
         demos: a demo set or the path of one (relative paths: :func:`dgql_envs.shipped.resolve_demo_path`).
@@ -104,17 +104,13 @@ def demo_transitions(
         env.close()
         raise ValueError("demo_transitions does not support Dict observation spaces yet")
     demo_set.check_compatible(None, env.action_space)
-    base = env.unwrapped
-    restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
     columns: dict[str, list[Any]] = {
         name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")
     }
     try:
         for index, demo in enumerate(demo_set):
-            obs, info = env.reset(seed=demo.reset_seed)
-            if demo.initial_state is not None and restore is not None and observe is not None:
-                restore(demo.initial_state)
-                obs, info = observe()
+            observed = reset_to_start(env, demo.reset_seed, demo.initial_state)
+            obs, info = observation_at(env, observed)
             terminated = truncated = False
             rewards = []
             for step, action in enumerate(demo.actions):

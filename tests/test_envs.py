@@ -11,6 +11,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import dgql_envs
 from dgql_envs import Demo, DemoSet, EnvMaker, load_demos, make_replay_env
+from dgql_envs.wrappers import ReplaySettings
 
 # DGQL/Guided-v0 wraps another id around a guide model it must be given: tests/test_guide.py covers it.
 ALL_IDS = sorted(env_id for env_id in gym.registry if env_id.startswith("DGQL/") and env_id != "DGQL/Guided-v0")
@@ -222,7 +223,7 @@ def test_replay_on_an_env_this_project_did_not_write():
 def test_slippery_env_gets_fresh_dynamics_noise_per_episode():
     # With a slippery floor, reseeding the env from the demo's seed alone would repeat the same slips.
     demos = _frozen_lake_demos(is_slippery=True)  # the path recorded without slips, labelled slippery
-    env = make_replay_env("FrozenLake-v1", demos, is_slippery=True, curriculum_stage=6)
+    env = make_replay_env("FrozenLake-v1", demos, ReplaySettings(curriculum_stage=6), is_slippery=True)
     env.reset(seed=0)
     ends = {env.reset()[0] for _ in range(40)}
     assert len(ends) > 1

@@ -20,7 +20,7 @@ import pytest
 import dgql_envs
 from dgql_envs import Demo, DemoSet, make_replay_env
 from dgql_envs.guide import GuidePolicyCurriculum, make_guide_env
-from dgql_envs.wrappers import DemoReplayCurriculum
+from dgql_envs.wrappers import DemoReplayCurriculum, ReplaySettings
 from tests.point_reach import ENV_ID, controller_demos
 
 GOLDEN = Path(__file__).with_name("data") / "reset_streams.json"
@@ -95,17 +95,21 @@ def _scenarios() -> dict[str, Callable[[], list[Any]]]:
             lambda _: 0, 20, 12,
         ),
         "frozen_slippery": lambda: _stream(
-            make_replay_env("FrozenLake-v1", frozen, is_slippery=True, curriculum_stage=5, replay_noise=0.4),
+            make_replay_env(
+                "FrozenLake-v1", frozen, ReplaySettings(curriculum_stage=5, replay_noise=0.4), is_slippery=True
+            ),
             lambda step: [2, 1, 1][step], 20,
         ),
         "point_box": lambda: _stream(
-            make_replay_env(ENV_ID, point, replay_noise=0.2), lambda _: np.array([0.1], np.float32), 10, 3,
+            make_replay_env(ENV_ID, point, ReplaySettings(replay_noise=0.2)),
+            lambda _: np.array([0.1], np.float32), 10, 3,
         ),
         "frozen_fallback": lambda: _stream(
             gym.wrappers.TimeLimit(
                 DemoReplayCurriculum(
-                    _unlimited("FrozenLake-v1", is_slippery=True), frozen, curriculum_stage=6, replay_noise=0.9,
-                    max_replay_attempts=2, env_id="FrozenLake-v1", env_kwargs={"is_slippery": True},
+                    _unlimited("FrozenLake-v1", is_slippery=True), frozen,
+                    ReplaySettings(curriculum_stage=6, replay_noise=0.9, max_replay_attempts=2),
+                    env_id="FrozenLake-v1", env_kwargs={"is_slippery": True},
                 ),
                 max_episode_steps=100,
             ),

@@ -13,7 +13,7 @@ import dgql_envs
 from dgql_envs import make_replay_env
 from dgql_envs.guide import make_guide_env
 from dgql_envs.replay import noisy_action
-from dgql_envs.wrappers import SuccessFromReturn
+from dgql_envs.wrappers import ReplaySettings, SuccessFromReturn
 from dgql_sb3 import AWAC, CQLDQN, CurriculumCallback, DemoMixReplayBuffer
 
 NON_FINITE = [math.nan, math.inf, -math.inf]
@@ -43,7 +43,7 @@ def test_noisy_action_refuses_a_non_finite_noise(value):
 def test_make_replay_env_refuses_non_finite_noise_and_time_limit(value):
     demos = dgql_envs.shipped_demos("linegrid.npz")
     with pytest.raises(ValueError, match="replay_noise must be a finite number"):
-        make_replay_env("DGQL/LineGrid-v0", demos, replay_noise=value)
+        make_replay_env("DGQL/LineGrid-v0", demos, ReplaySettings(replay_noise=value))
     with pytest.raises(ValueError, match=r"max_episode_steps must be an integer >= 1"):
         make_replay_env("DGQL/LineGrid-v0", demos, max_episode_steps=value)
     with pytest.raises(ValueError, match=r"max_episode_steps must be an integer >= 1"):

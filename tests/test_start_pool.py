@@ -7,6 +7,7 @@ import pytest
 import dgql_envs
 from dgql_envs import Demo, DemoSet, make_replay_env
 from dgql_envs.start_pool import StartPool, validate_pool_settings
+from dgql_envs.wrappers import ReplaySettings
 
 
 def test_pool_fills_first_then_reuses_by_chance():
@@ -93,5 +94,5 @@ def test_reuse_is_refused_for_an_env_that_cannot_capture_its_state():
     demo = Demo(actions=np.array([2, 2, 1, 1, 1, 2]), rewards=np.zeros(6), success=True, reset_seed=0)
     demos = DemoSet("FrozenLake-v1", {"is_slippery": False}, (demo,), dgql_envs.__version__)
     with pytest.raises(TypeError, match="capture_state.*start_pool_size=0"):
-        make_replay_env("FrozenLake-v1", demos, is_slippery=False, start_pool_size=4)
-    make_replay_env("FrozenLake-v1", demos, is_slippery=False, start_pool_size=0).reset(seed=0)
+        make_replay_env("FrozenLake-v1", demos, ReplaySettings(start_pool_size=4), is_slippery=False)
+    make_replay_env("FrozenLake-v1", demos, ReplaySettings(start_pool_size=0), is_slippery=False).reset(seed=0)

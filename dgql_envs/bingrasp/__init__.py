@@ -1,7 +1,8 @@
 """BinGrasp (paper A.1.2): visual bin grasping with a robosuite Panda, its scripted expert and demos.
 
 Importing this package does not import robosuite or MuJoCo (``import dgql_envs`` registers the
-ids without them); :func:`make_bingrasp` and the attributes ``BinGraspEnv``,
+ids without them: they name ``"dgql_envs.bingrasp.env:BinGraspEnv"`` for
+:func:`dgql_envs.wrappers.make_curriculum_env`); the attributes ``BinGraspEnv`` and
 ``ScriptedGraspExpert`` import them on first use. See ``docs/bingrasp.md``.
 """
 
@@ -10,8 +11,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    import gymnasium as gym
-
     from dgql_envs.bingrasp.env import BinGraspEnv
     from dgql_envs.bingrasp.expert import ScriptedGraspExpert
 
@@ -28,44 +27,6 @@ BINGRASP_IDS: dict[str, tuple[str, str | None]] = {
 }
 
 
-def make_bingrasp(
-    demos: Any = None,
-    curriculum_stage: int | None = None,
-    num_stages: int | None = None,
-    replay_noise: float = 0.0,
-    max_replay_attempts: int = 10,
-    start_pool_size: int = 0,
-    fresh_replay_share: float = 0.25,
-    shipped_demos: str | None = None,
-    **env_kwargs: Any,
-) -> gym.Env[Any, Any]:
-    """Entry point of the BinGrasp ids: :class:`BinGraspEnv`, wrapped for demo replay when given demos.
-
-    Args:
-        demos: a demo set or file; ``None`` uses ``shipped_demos`` (the ``...Replay-v0`` ids) or none.
-        curriculum_stage, num_stages, replay_noise, max_replay_attempts, start_pool_size,
-            fresh_replay_share: see :class:`dgql_envs.wrappers.DemoReplayCurriculum`.
-        shipped_demos: name of a shipped demo set (:mod:`dgql_envs.shipped`) used when ``demos`` is ``None``.
-        **env_kwargs: forwarded to :class:`BinGraspEnv` (``observation``, ``image_size``, ...).
-    """
-    from dgql_envs.bingrasp.env import BinGraspEnv
-    from dgql_envs.wrappers import make_curriculum_env
-
-    return make_curriculum_env(
-        BinGraspEnv,
-        DEMO_ENV_ID,
-        demos=demos,
-        shipped_demos=shipped_demos,
-        curriculum_stage=curriculum_stage,
-        num_stages=num_stages,
-        replay_noise=replay_noise,
-        max_replay_attempts=max_replay_attempts,
-        start_pool_size=start_pool_size,
-        fresh_replay_share=fresh_replay_share,
-        **env_kwargs,
-    )
-
-
 def __getattr__(name: str) -> Any:
     if name == "BinGraspEnv":
         from dgql_envs.bingrasp.env import BinGraspEnv
@@ -78,4 +39,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["BINGRASP_IDS", "DEMO_ENV_ID", "BinGraspEnv", "ScriptedGraspExpert", "make_bingrasp"]
+__all__ = ["BINGRASP_IDS", "DEMO_ENV_ID", "BinGraspEnv", "ScriptedGraspExpert"]
