@@ -308,6 +308,34 @@ def add_demos_to_buffer(
 SelfDemoLearner = TypeVar("SelfDemoLearner", bound="DemoLearnerMixin")
 
 
+def demo_mix_buffer(
+    demo_ratio: float | None,
+    replay_buffer_class: type[ReplayBuffer] | None,
+    replay_buffer_kwargs: dict[str, Any] | None,
+) -> tuple[type[ReplayBuffer] | None, dict[str, Any] | None]:
+    """The replay buffer class and kwargs of an algorithm's ``demo_ratio`` argument.
+
+    ``None`` keeps the given buffer; a ratio in ``[0, 1]`` gives a :class:`DemoMixReplayBuffer` that
+    draws that fraction of every batch from the demos (a YAML then says ``demo_ratio: 0.5`` instead
+    of naming a buffer class).
+
+    Raises:
+        ValueError: a ratio with another ``replay_buffer_class``, or a ratio given twice.
+    """
+    if demo_ratio is None:
+        return replay_buffer_class, replay_buffer_kwargs
+    ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
+    if replay_buffer_class not in (None, DemoMixReplayBuffer):
+        assert replay_buffer_class is not None
+        raise ValueError(
+            f"demo_ratio={demo_ratio} uses a DemoMixReplayBuffer; it cannot go with "
+            f"replay_buffer_class={replay_buffer_class.__name__}"
+        )
+    if replay_buffer_kwargs and "demo_ratio" in replay_buffer_kwargs:
+        raise ValueError("demo_ratio is given both as an argument and in replay_buffer_kwargs; give it once")
+    return DemoMixReplayBuffer, {**(replay_buffer_kwargs or {}), "demo_ratio": ratio}
+
+
 class DemoLearnerMixin:
     """Demos for an off-policy algorithm: added to its replay buffer once, before learning or pretraining.
 

@@ -11,7 +11,9 @@ run a curriculum env at stage 0, the task's true start, unless ``--env-kwargs cu
 asks for another stage: a model trained with DGQL is watched on the task as it is, not next to the
 goal where the curriculum began.
 
-A YAML may name ``dgql_sb3.buffers.DemoMixReplayBuffer`` as ``replay_buffer_class``.
+A YAML asks for a :class:`~dgql_sb3.buffers.DemoMixReplayBuffer` with the algorithms' typed
+``demo_ratio: 0.5`` (CQL, AWAC); the zoo entry sets no attribute on rl_zoo3's modules (rl_zoo3
+evaluates a ``replay_buffer_class`` string in its own namespace, which does not know dgql).
 """
 
 from __future__ import annotations
@@ -61,10 +63,7 @@ def register_algorithms() -> None:
     Raises:
         ValueError: rl_zoo3 already has one of the names for another class.
     """
-    import rl_zoo3.exp_manager
     from rl_zoo3.utils import ALGOS
-
-    import dgql_sb3
 
     for name, cls in ALGORITHMS.items():
         if ALGOS.get(name, cls) is not cls:
@@ -72,9 +71,6 @@ def register_algorithms() -> None:
                 f"rl_zoo3 already has {name!r} ({ALGOS[name].__name__}); cannot add {cls.__name__}"
             )
         ALGOS[name] = cls
-    # rl_zoo3 evaluates `replay_buffer_class: ...` strings in its exp_manager module; giving it the
-    # package name lets a YAML say `replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer`.
-    rl_zoo3.exp_manager.dgql_sb3 = dgql_sb3  # type: ignore[attr-defined]
 
 
 def _with_default_config(args: list[str]) -> list[str]:

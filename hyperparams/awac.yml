@@ -39,8 +39,7 @@ DGQL/BinGrasp-v0:
   policy: CnnPolicy
   demos: demos/bingrasp_100.npz
   offline_steps: 5000
-  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
-  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
   buffer_size: 50000
   batch_size: 64
@@ -53,8 +52,7 @@ DGQL/BinGraspState-v0:
   demos: demos/bingrasp_100.npz
   demo_env_id: DGQL/BinGraspState-v0
   offline_steps: 5000
-  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
-  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
   buffer_size: 200000
   batch_size: 256

@@ -20,8 +20,7 @@ DGQL/BinGrasp-v0:
   policy: CnnPolicy
   demos: demos/bingrasp_100.npz
   cql_alpha: 1.0
-  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
-  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0001
   buffer_size: 50000
   learning_starts: 1000
@@ -38,8 +37,7 @@ DGQL/BinGraspState-v0:
   demos: demos/bingrasp_100.npz
   demo_env_id: DGQL/BinGraspState-v0
   cql_alpha: 1.0
-  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer
-  replay_buffer_kwargs: "dict(demo_ratio=0.5)"
+  demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
   buffer_size: 200000
   learning_starts: 1000

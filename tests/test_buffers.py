@@ -110,3 +110,16 @@ def test_relative_demo_paths_resolve_to_the_shipped_sets(tmp_path, monkeypatch) 
     monkeypatch.chdir(tmp_path)
     assert resolve_demo_path(LINE) == dgql_envs.shipped_demos("linegrid.npz")
     assert len(demo_transitions(LINE)) == 19
+
+
+def test_demo_ratio_gives_the_demo_mix_buffer_and_refuses_another_class() -> None:
+    from dgql_sb3 import CQLDQN
+    from dgql_sb3.buffers import DemoMixReplayBuffer, demo_mix_buffer
+
+    model = CQLDQN("MlpPolicy", "DGQL/LineGrid-v0", demos=LINE, demo_ratio=0.25, policy_kwargs={"net_arch": [8]})
+    assert isinstance(model.replay_buffer, DemoMixReplayBuffer) and model.replay_buffer.demo_ratio == 0.25
+    assert demo_mix_buffer(None, ReplayBuffer, {"x": 1}) == (ReplayBuffer, {"x": 1})
+    with pytest.raises(ValueError, match="cannot go with replay_buffer_class=ReplayBuffer"):
+        demo_mix_buffer(0.5, ReplayBuffer, None)
+    with pytest.raises(ValueError, match="give it once"):
+        demo_mix_buffer(0.5, None, {"demo_ratio": 0.5})

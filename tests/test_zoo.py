@@ -52,13 +52,12 @@ def test_trains_each_algorithm_from_its_yaml(tmp_path: Path, algo: str, env_id: 
     assert model.num_timesteps == 200
 
 
-def test_yaml_can_name_the_demo_mix_buffer(tmp_path: Path) -> None:
+def test_yaml_asks_for_the_demo_mix_buffer_with_a_typed_demo_ratio(tmp_path: Path) -> None:
     demos = controller_demos(gain=4.0, num_demos=3).save(tmp_path / "point.npz")
     config = tmp_path / "cql.yml"
     config.write_text(
         f"{ENV_ID}:\n  n_timesteps: 150\n  policy: MlpPolicy\n  demos: {demos}\n  learning_starts: 50\n"
-        "  replay_buffer_class: dgql_sb3.buffers.DemoMixReplayBuffer\n"
-        "  replay_buffer_kwargs: dict(demo_ratio=0.5)\n"
+        "  demo_ratio: 0.5\n"
         "  policy_kwargs: dict(net_arch=[8])\n"
     )
     result = _train(
@@ -66,6 +65,18 @@ def test_yaml_can_name_the_demo_mix_buffer(tmp_path: Path) -> None:
         "--gym-packages", "point_reach", extra_path=str(REPO / "tests"),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
+    (saved,) = tmp_path.glob("cql_qtopt/*/*.zip")
+    assert zoo.ALGORITHMS["cql_qtopt"].load(saved).demo_ratio == 0.5
+
+
+def test_the_zoo_entry_sets_no_attribute_on_rl_zoo3_modules() -> None:
+    import rl_zoo3.exp_manager
+    import rl_zoo3.utils
+
+    before = {name: set(vars(module)) for name, module in (("exp", rl_zoo3.exp_manager), ("utils", rl_zoo3.utils))}
+    zoo.register_algorithms()
+    assert {"exp": set(vars(rl_zoo3.exp_manager)), "utils": set(vars(rl_zoo3.utils))} == before
+    assert not hasattr(rl_zoo3.exp_manager, "dgql_sb3")
 
 
 def test_every_dgql_yaml_entry_names_a_known_algorithm_option() -> None:
@@ -76,8 +87,6 @@ def test_every_dgql_yaml_entry_names_a_known_algorithm_option() -> None:
     for algo, cls in zoo.ALGORITHMS.items():
         config = yaml.safe_load((REPO / "hyperparams" / f"{algo}.yml").read_text())
         accepted = set(inspect.signature(cls.__init__).parameters)
-        if algo == "cql_qtopt":
-            accepted |= set(inspect.signature(zoo.QTOpt.__init__).parameters)
         zoo_keys = {
             "n_timesteps",
             "n_envs",

@@ -24,7 +24,7 @@ from dgql_sb3.awac.policies import (
     MlpPolicy,
     MultiInputPolicy,
 )
-from dgql_sb3.buffers import DemoLearnerMixin
+from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
@@ -64,6 +64,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         replay_buffer_kwargs: its kwargs.
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        demo_ratio: fraction of each batch drawn from the demos (a
+            :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`); ``None``: demos among the online data.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ``n_critics``, ...).
@@ -104,6 +106,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         replay_buffer_kwargs: dict[str, Any] | None = None,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
+        demo_ratio: float | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -119,6 +122,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
             raise ValueError(
                 f"need n_action_samples >= 1 and offline_steps >= 0, got {n_action_samples}, {offline_steps}"
             )
+        self.demo_ratio = demo_ratio
+        buffer_class, buffer_kwargs = demo_mix_buffer(demo_ratio, replay_buffer_class, replay_buffer_kwargs)
         super().__init__(
             policy,
             env,
@@ -130,8 +135,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
             gamma,
             train_freq,
             gradient_steps,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
+            replay_buffer_class=buffer_class,
+            replay_buffer_kwargs=buffer_kwargs,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,

@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule
 from stable_baselines3.dqn import DQN
@@ -19,7 +20,7 @@ from torch.nn import functional as F
 
 from dgql_envs.replay import finite_number
 from dgql_envs.wrappers import DemoSource
-from dgql_sb3.buffers import DemoLearnerMixin
+from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer
 from dgql_sb3.qtopt import QTOpt, QTOptPolicy
 
 
@@ -43,7 +44,9 @@ class CQLDQN(DemoLearnerMixin, DQN):
         cql_alpha: weight of the conservative penalty (0 is plain DQN).
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
-        **others: see :class:`stable_baselines3.DQN`.
+        demo_ratio: fraction of each batch drawn from the demos (a
+            :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`); ``None``: demos among the online data.
+        others: as :class:`stable_baselines3.DQN`.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -60,6 +63,7 @@ class CQLDQN(DemoLearnerMixin, DQN):
         cql_alpha: float = 1.0,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
+        demo_ratio: float | None = None,
         learning_rate: float | Schedule = 1e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -90,9 +94,11 @@ class CQLDQN(DemoLearnerMixin, DQN):
         self.cql_alpha = float(cql_alpha)
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
+        self.demo_ratio = demo_ratio
+        buffer_class, buffer_kwargs = demo_mix_buffer(demo_ratio, replay_buffer_class, replay_buffer_kwargs)
         super().__init__(
             policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
-            gradient_steps, replay_buffer_class, replay_buffer_kwargs, optimize_memory_usage, n_steps,
+            gradient_steps, buffer_class, buffer_kwargs, optimize_memory_usage, n_steps,
             target_update_interval, exploration_fraction, exploration_initial_eps, exploration_final_eps,
             max_grad_norm, stats_window_size, tensorboard_log, policy_kwargs, verbose, seed, device,
             _init_setup_model,
@@ -149,7 +155,9 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         cql_samples: uniform actions per state for the logsumexp.
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
-        **others: see :class:`dgql_sb3.qtopt.QTOpt`.
+        demo_ratio: fraction of each batch drawn from the demos (a
+            :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`, as RLPD); ``None``: demos among the online data.
+        others: as :class:`dgql_sb3.qtopt.QTOpt` (``learning_rate`` ... ``device``).
     """
 
     def __init__(
@@ -161,7 +169,33 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         cql_samples: int = 10,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
-        **qtopt_kwargs: Any,
+        demo_ratio: float | None = None,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        target_update_interval: int = 1,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 0.5,
+        exploration_final_eps: float = 0.1,
+        loss: str = "mse",
+        max_grad_norm: float = 10.0,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
     ) -> None:
         _check_alpha(cql_alpha)
         if cql_samples < 1:
@@ -171,7 +205,38 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         self.cql_samples = int(cql_samples)
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
-        super().__init__(policy, env, **qtopt_kwargs)
+        self.demo_ratio = demo_ratio
+        buffer_class, buffer_kwargs = demo_mix_buffer(demo_ratio, replay_buffer_class, replay_buffer_kwargs)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=buffer_class,
+            replay_buffer_kwargs=buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            target_update_interval=target_update_interval,
+            exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            loss=loss,
+            max_grad_norm=max_grad_norm,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
 
     def _setup_model(self) -> None:
         super()._setup_model()
