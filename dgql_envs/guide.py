@@ -7,9 +7,9 @@ success, measured by :func:`measure_guide_horizon` unless given; ``K`` defaults 
 stage ``K - 1`` starts one step short of where the guide usually succeeds and stage 0 is the true
 start. No reset to demo initial states is needed.
 
-The wrapper exposes the stage interface of :class:`dgql_envs.wrappers.DemoReplayCurriculum`
-(``curriculum_stage``, ``num_stages``, ``set_curriculum_stage``, ``total_replay_steps`` and the reset
-info keys), so :class:`dgql_sb3.callbacks.CurriculumCallback` drives it unchanged.
+The wrapper is a :class:`dgql_envs.wrappers.CurriculumStages`, like the demo replay: the base class
+owns the reset loop (attempts, fallback, counters, info keys) and this wrapper supplies only the
+guide's prefix, so :class:`dgql_sb3.callbacks.CurriculumCallback` drives it unchanged.
 
 Guide steps happen inside ``reset()``: a ``TimeLimit`` outside the wrapper does not count them.
 Where the env offers the replay protocol (``replay_step`` and ``observe`` on ``env.unwrapped``, as

@@ -1,5 +1,11 @@
 """The wrapper that turns any replayable env into a DGQL curriculum env: noisy partial replay on reset.
 
+:class:`CurriculumStages` is the base of every curriculum wrapper (this one and the guide's in
+:mod:`dgql_envs.guide`): its ``reset()`` owns the loop below (a template method), and a subclass
+supplies only where an episode starts and how its prefix runs. :class:`ReplaySettings` holds the
+replay settings; :func:`reset_to_start` is the one "go to the demo's start" (also used by the demo
+buffers and the Minari export).
+
 Every ``reset()`` (paper, Algorithm 1, lines 5-12):
 
 1. picks a demo uniformly at random from the wrapper's own generator (seeded by ``reset(seed=...)``);
