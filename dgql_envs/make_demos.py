@@ -2,7 +2,7 @@
 
 ``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
 ``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
-``DGQL/BinGrasp-v0`` with a progress bar (about 4 demos/s on one core).
+``DGQL/BinGrasp-v0`` with a progress bar (about 15 demos/s on one core).
 
 ``to-minari SET DATASET_ID [--env-id ID]`` writes a demo set as a local Minari dataset and
 ``from-minari DATASET_ID --out FILE`` reads one back (the ``minari`` extra; see
@@ -100,6 +100,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     grasp.add_argument(
         "--out", type=_demo_file, default=None, help=f"file to write (default {default_dir}/bingrasp_N.npz)"
     )
+    grasp.add_argument(
+        "--arm-drive", choices=("weld", "robosuite_osc"), default="weld",
+        help="the env's arm drive the demos are recorded (and must be replayed) with",
+    )  # fmt: skip
     to_minari = sub.add_parser("to-minari", help="write a demo set as a local Minari dataset (minari extra)")
     to_minari.add_argument("demos", help="demo set file (a relative demos/NAME may name a shipped set)")
     to_minari.add_argument("dataset_id", help="Minari dataset id, e.g. dgql/linegrid/expert-v0")
@@ -130,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
         out = args.out or default_dir / f"bingrasp_{args.episodes}.npz"
-        demo_set = record_demo_set(args.episodes, seed=args.seed)
+        demo_set = record_demo_set(args.episodes, seed=args.seed, arm_drive=args.arm_drive)
         path = save_demos(demo_set, out)
         tried = demo_set.extras["scenes_tried"]
         print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {path} ({tried} scenes tried)")

@@ -16,7 +16,7 @@ spec is the export env's id (no curriculum), so ``dataset.recover_environment()`
 (``(T, H, W, 1 or 3)``, ``(T, H, W)``). dgql therefore stores ``uint8`` image observations
 channel-first, ``(3, H, W)`` (the layout SB3's CNN policies take), which Minari keeps as raw
 bytes; the dataset's ``observation_space`` says so and :func:`import_minari` turns them back.
-The set-level record (env id and kwargs, package version, extras, the layout) is the dataset
+The set-level record (env id and kwargs, package version, extras, dynamics version, the layout) is the dataset
 metadata key ``dgql``, a JSON string.
 """
 
@@ -146,7 +146,9 @@ def export_minari(
     env = gym.make(dataclasses.replace(spec, max_episode_steps=None), **kwargs)
     ignored = ("render_mode", *getattr(type(env.unwrapped), "DEMO_IGNORED_KWARGS", ()))
     try:
-        demo_set.check_compatible(None, env.action_space, kwargs, ignored)
+        demo_set.check_compatible(
+            None, env.action_space, kwargs, ignored, getattr(env.unwrapped, "dynamics_version", None)
+        )
     except DemoMismatchError:
         env.close()
         raise
@@ -185,6 +187,7 @@ def export_minari(
         "env_kwargs": dict(demo_set.env_kwargs),
         "package_version": demo_set.package_version,
         "extras": dict(demo_set.extras),
+        "dynamics_version": demo_set.dynamics_version,
         "observation_env_id": env_id,
         "observation_env_kwargs": kwargs,
         "observation_layout": layout,
@@ -275,4 +278,5 @@ def import_minari(dataset: str | MinariDataset) -> DemoSet:
         demos=tuple(demos),
         package_version=record["package_version"] if record is not None else "",
         extras=dict(record["extras"]) if record is not None else {"minari_dataset": dataset.id},
+        dynamics_version=record.get("dynamics_version") if record is not None else None,
     )

@@ -360,7 +360,9 @@ class DemoReplayCurriculum(CurriculumStages):
             )
         self.settings = settings
         self.demos = load_demos(resolve_demo_path(demos))
-        self.demos.check_compatible(env_id, env.action_space, env_kwargs, ignored_kwargs)
+        self.demos.check_compatible(
+            env_id, env.action_space, env_kwargs, ignored_kwargs, getattr(env.unwrapped, "dynamics_version", None)
+        )
         self.num_stages = default_num_stages(self.demos.lengths) if settings.num_stages is None else settings.num_stages
         validate_stage(0, self.num_stages)
         stage = self.num_stages - 1 if settings.curriculum_stage is None else settings.curriculum_stage

@@ -103,7 +103,7 @@ def demo_transitions(
     if isinstance(env.observation_space, spaces.Dict):
         env.close()
         raise ValueError("demo_transitions does not support Dict observation spaces yet")
-    demo_set.check_compatible(None, env.action_space)
+    demo_set.check_compatible(None, env.action_space, dynamics_version=getattr(env.unwrapped, "dynamics_version", None))
     columns: dict[str, list[Any]] = {
         name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")
     }

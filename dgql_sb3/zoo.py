@@ -51,10 +51,14 @@ COMMANDS: dict[str, str] = {"train": "rl_zoo3.train", "enjoy": "rl_zoo3.enjoy", 
 _WATCH_COMMANDS = ("enjoy", "record-video")
 
 
+#: The hyperparameter folder shipped with dgql (a package resource; the checkout's ``hyperparams/``).
+HYPERPARAMS_DIR = Path(str(files("dgql_sb3").joinpath("hyperparams")))
+
+
 def shipped_hyperparams(algo: str) -> Path | None:
     """The YAML shipped with dgql for ``algo`` (``hyperparams/<algo>.yml``), or ``None`` if there is none."""
-    path = files("dgql_sb3").joinpath("hyperparams", f"{algo}.yml")
-    return Path(str(path)) if path.is_file() else None
+    path = HYPERPARAMS_DIR / f"{algo}.yml"
+    return path if path.is_file() else None
 
 
 def register_algorithms() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -22,7 +24,9 @@ def _local_datasets(tmp_path, monkeypatch):
 
 
 def _assert_same_sets(a: DemoSet, b: DemoSet, observations: bool = True) -> None:
-    assert (a.env_id, dict(a.env_kwargs), len(a)) == (b.env_id, dict(b.env_kwargs), len(b))
+    assert (a.env_id, dict(a.env_kwargs), len(a), a.dynamics_version) == (
+        b.env_id, dict(b.env_kwargs), len(b), b.dynamics_version
+    )
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.actions, y.actions) and x.actions.dtype == y.actions.dtype
         assert np.array_equal(x.rewards, y.rewards)
@@ -68,7 +72,7 @@ def test_a_dataset_id_that_exists_is_refused_and_a_mismatched_env_too():
 @pytest.mark.robot
 def test_a_bingrasp_set_exports_with_lossless_images_and_its_env_recovers():
     full = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz"))
-    subset = DemoSet(full.env_id, full.env_kwargs, full.demos[:2], full.package_version, full.extras)
+    subset = dataclasses.replace(full, demos=full.demos[:2])
     dataset_id = "dgql/bingrasp/expert-v0"
     export_minari(subset, dataset_id, **ABOUT)
     dataset = minari.load_dataset(dataset_id)
@@ -86,7 +90,7 @@ def test_a_bingrasp_set_exports_with_lossless_images_and_its_env_recovers():
     imported = import_minari(dataset)
     _assert_same_sets(subset, imported, observations=False)
     assert imported[0].observations.shape == (len(demo) + 1, 64, 64, 3)  # the image id's own observations
-    stage = {"curriculum_stage": 30}
+    stage = {"curriculum_stage": 20}
     assert _replayed_states("DGQL/BinGraspState-v0", imported, range(2), **stage) == _replayed_states(
         "DGQL/BinGraspState-v0", subset, range(2), **stage
     )
