@@ -4,7 +4,8 @@
 ``DGQL/MazeGridReplay-v0`` (DQN, 5 seeds) and on ``DGQL/BinGraspStateReplay-v0`` (QT-Opt, 2 seeds,
 ``--bingrasp-steps`` policy steps), each without start reuse (``start_pool_size=0``, the paper) and
 with it (on BinGrasp the ``start_pool_size``/``fresh_replay_share`` of ``hyperparams/qtopt.yml``'s
-recommended entry; on the gridworlds a pool of 4, see ``GRIDWORLD_REUSE``). Hyperparameters and curriculum callbacks come from ``hyperparams/{dqn,qtopt}.yml``.
+recommended entry; on the gridworlds a pool of 4, see ``GRIDWORLD_REUSE``). Hyperparameters and
+curriculum callbacks come from ``hyperparams/{dqn,qtopt}.yml``.
 
 For every run it records the policy steps and wall time at which each curriculum stage was first
 reached. Each run is a job that writes ``<out>/runs/<env>__<mode>__<seed>.json`` when it ends;
@@ -124,7 +125,7 @@ def summarise(args: Args) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for env_id in args.envs:
-        runs = {reuse: [] for reuse in (False, True)}
+        runs: dict[bool, list[Any]] = {reuse: [] for reuse in (False, True)}
         for reuse in (False, True):
             for seed in range(RUNS[env_id][2]):
                 path = job_path(args, env_id, reuse, seed)
