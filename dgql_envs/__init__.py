@@ -6,8 +6,6 @@ Importing this package registers every ``DGQL/...`` id. Where the noisy replay h
 
 from __future__ import annotations
 
-from functools import partial
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -15,23 +13,19 @@ import gymnasium as gym
 from dgql_envs.demos import Demo, DemoFormatError, DemoMismatchError, DemoSet, load_demos, save_demos
 from dgql_envs.gridworld import LineGridEnv, MazeGridEnv, RoomsGridEnv
 from dgql_envs.replay import default_num_stages, noisy_action, replay_length
-from dgql_envs.wrappers import DemoReplayCurriculum, SuccessFromReturn, make_curriculum_env, make_replay_env
+from dgql_envs.shipped import resolve_demo_path, shipped_demos, shipped_demos_dir
+from dgql_envs.wrappers import (
+    DemoReplayCurriculum,
+    ReplaySettings,
+    SuccessFromReturn,
+    make_curriculum_env,
+    make_replay_env,
+)
 
 __version__ = "0.1.0"
 
-#: Where the shipped demo sets live (the repository's ``demos/`` folder).
-DEMOS_DIR = Path(__file__).resolve().parent.parent / "demos"
-
-
-def shipped_demos(name: str) -> Path:
-    """Path of a demo set shipped in ``demos/``, e.g. ``shipped_demos("linegrid.npz")``."""
-    path = DEMOS_DIR / name
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"shipped demo set {name!r} not found at {path}; dgql's demo files come with the source tree "
-            "(install with `pip install -e .`) or regenerate them: `python -m dgql_envs.make_demos gridworld`"
-        )
-    return path
+#: Where the shipped demo sets live (package resource; the checkout's ``demos/`` folder in a checkout).
+DEMOS_DIR = shipped_demos_dir()
 
 
 class EnvMaker:
@@ -48,18 +42,6 @@ class EnvMaker:
         return gym.make(self.env_id, **self.make_kwargs)
 
 
-class _ShippedDemoEntryPoint:
-    """Entry point of a ``...Replay-v0`` id: the base id with its shipped demo set by default."""
-
-    def __init__(self, env_cls: type[gym.Env[Any, Any]], demo_env_id: str, demo_file: str) -> None:
-        self.env_cls, self.demo_env_id, self.demo_file = env_cls, demo_env_id, demo_file
-
-    def __call__(self, demos: Any = None, **kwargs: Any) -> gym.Env[Any, Any]:
-        return make_curriculum_env(
-            self.env_cls, self.demo_env_id, demos=shipped_demos(self.demo_file) if demos is None else demos, **kwargs
-        )
-
-
 # Gridworlds (paper A.1.1), in rising difficulty. Time limit: twice the number of free cells.
 # Each has a plain id and a `...Replay-v0` id that loads its shipped shortest-path demo by default
 # (rl_zoo3 keys hyperparameters by id, so plain DQN and DGQL need one id each).
@@ -69,11 +51,17 @@ GRIDWORLDS: dict[str, tuple[type[gym.Env[Any, Any]], int, str]] = {
     "DGQL/MazeGrid-v0": (MazeGridEnv, 120, "mazegrid.npz"),
 }
 
+# One entry point for every id, a string with JSON kwargs, so that specs serialise (a Minari dataset
+# stores its env's spec) and the env class is imported only when the id is made.
+_ENTRY_POINT = "dgql_envs.wrappers:make_curriculum_env"
+
 for _env_id, (_env_cls, _limit, _demo_file) in GRIDWORLDS.items():
-    gym.register(id=_env_id, entry_point=partial(make_curriculum_env, _env_cls, _env_id), max_episode_steps=_limit)
+    _kwargs = {"env_cls": f"{_env_cls.__module__}:{_env_cls.__name__}", "demo_env_id": _env_id}
+    gym.register(_env_id, _ENTRY_POINT, kwargs=_kwargs, max_episode_steps=_limit)
     gym.register(
-        id=_env_id.replace("-v0", "Replay-v0"),
-        entry_point=_ShippedDemoEntryPoint(_env_cls, _env_id, _demo_file),
+        _env_id.replace("-v0", "Replay-v0"),
+        _ENTRY_POINT,
+        kwargs={**_kwargs, "shipped_demos": _demo_file},
         max_episode_steps=_limit,
     )
 
@@ -85,15 +73,14 @@ gym.register(id="DGQL/Guided-v0", entry_point="dgql_envs.guide:make_guide_env", 
 # gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
 # given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and
 # state ids share dynamics and demo sets; `...Replay-v0` load demos/bingrasp_100.npz by default.
-from dgql_envs.bingrasp import BINGRASP_IDS, make_bingrasp  # noqa: E402  (no robosuite import)
+from dgql_envs.bingrasp import BINGRASP_IDS, DEMO_ENV_ID  # noqa: E402  (no robosuite import)
 
 for _env_id, (_observation, _shipped) in BINGRASP_IDS.items():
+    _kwargs = {"env_cls": "dgql_envs.bingrasp.env:BinGraspEnv", "demo_env_id": DEMO_ENV_ID, "observation": _observation}
     gym.register(
-        id=_env_id,
-        entry_point=make_bingrasp,
-        kwargs={"observation": _observation, "shipped_demos": _shipped},
+        _env_id, _ENTRY_POINT, kwargs={**_kwargs, "shipped_demos": _shipped} if _shipped else _kwargs,
         max_episode_steps=None,
-    )
+    )  # fmt: skip
 
 __all__ = [
     "DEMOS_DIR",
@@ -104,6 +91,7 @@ __all__ = [
     "DemoReplayCurriculum",
     "DemoSet",
     "EnvMaker",
+    "ReplaySettings",
     "SuccessFromReturn",
     "__version__",
     "default_num_stages",
@@ -112,6 +100,7 @@ __all__ = [
     "make_replay_env",
     "noisy_action",
     "replay_length",
+    "resolve_demo_path",
     "save_demos",
     "shipped_demos",
 ]

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -37,7 +36,9 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401  (registers the DGQL ids the demos were recorded on)
 from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
-from dgql_envs.wrappers import DemoSource
+from dgql_envs.replay import finite_number
+from dgql_envs.shipped import resolve_demo_path
+from dgql_envs.wrappers import DemoSource, observation_at, reset_to_start
 
 
 @dataclass(frozen=True)
@@ -66,19 +67,6 @@ class DemoTransitions:
         return len(self.actions)
 
 
-def resolve_demo_path(demos: DemoSource) -> DemoSource:
-    """A relative demo path that does not exist from the working folder is tried from the repository root.
-
-    So ``demos: demos/linegrid.npz`` in a hyperparameter file works from any folder.
-    """
-    if isinstance(demos, DemoSet):
-        return demos
-    path = Path(demos)
-    if not path.is_absolute() and not path.exists() and (dgql_envs.DEMOS_DIR.parent / path).is_file():
-        return dgql_envs.DEMOS_DIR.parent / path
-    return demos
-
-
 def demo_transitions(
     demos: DemoSource,
     env_id: str | None = None,
@@ -87,12 +75,12 @@ def demo_transitions(
 ) -> DemoTransitions:
     """Replay every demo with zero noise through the env and return its transitions.
 
-    Each demo starts from ``env.reset(seed=demo.reset_seed)`` (then ``restore_state`` of its exact
-    initial state where the env supports it), exactly as it was recorded; the env's time limit is
-    lifted for the replay.
+    Each demo starts where :func:`dgql_envs.wrappers.reset_to_start` puts it (the replay wrapper's
+    own code: ``env.reset(seed=demo.reset_seed)``, then ``restore_state`` of its exact initial state
+    where the env supports it), exactly as it was recorded; the env's time limit is lifted for the replay.
 
     Args:
-        demos: a demo set or the path of one (see :func:`resolve_demo_path`).
+        demos: a demo set or the path of one (relative paths: :func:`dgql_envs.shipped.resolve_demo_path`).
         env_id: the env to replay in; ``None`` uses the set's ``env_id``. Another id with the same
             dynamics gives the demos in its observations (e.g. demos recorded on
             ``DGQL/BinGrasp-v0`` replayed in ``DGQL/BinGraspState-v0``).
@@ -116,17 +104,13 @@ def demo_transitions(
         env.close()
         raise ValueError("demo_transitions does not support Dict observation spaces yet")
     demo_set.check_compatible(None, env.action_space, dynamics_version=getattr(env.unwrapped, "dynamics_version", None))
-    base = env.unwrapped
-    restore, observe = getattr(base, "restore_state", None), getattr(base, "observe", None)
     columns: dict[str, list[Any]] = {
         name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")
     }
     try:
         for index, demo in enumerate(demo_set):
-            obs, info = env.reset(seed=demo.reset_seed)
-            if demo.initial_state is not None and restore is not None and observe is not None:
-                restore(demo.initial_state)
-                obs, info = observe()
+            observed = reset_to_start(env, demo.reset_seed, demo.initial_state)
+            obs, info = observation_at(env, observed)
             terminated = truncated = False
             rewards = []
             for step, action in enumerate(demo.actions):
@@ -264,8 +248,7 @@ class DemoMixReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         demo_ratio: float = 0.5,
     ) -> None:
-        if not 0.0 <= demo_ratio <= 1.0:
-            raise ValueError(f"demo_ratio must be in [0, 1], got {demo_ratio}")
+        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
         super().__init__(
             buffer_size,
             observation_space,
@@ -323,6 +306,34 @@ def add_demos_to_buffer(
 
 
 SelfDemoLearner = TypeVar("SelfDemoLearner", bound="DemoLearnerMixin")
+
+
+def demo_mix_buffer(
+    demo_ratio: float | None,
+    replay_buffer_class: type[ReplayBuffer] | None,
+    replay_buffer_kwargs: dict[str, Any] | None,
+) -> tuple[type[ReplayBuffer] | None, dict[str, Any] | None]:
+    """The replay buffer class and kwargs of an algorithm's ``demo_ratio`` argument.
+
+    ``None`` keeps the given buffer; a ratio in ``[0, 1]`` gives a :class:`DemoMixReplayBuffer` that
+    draws that fraction of every batch from the demos (a YAML then says ``demo_ratio: 0.5`` instead
+    of naming a buffer class).
+
+    Raises:
+        ValueError: a ratio with another ``replay_buffer_class``, or a ratio given twice.
+    """
+    if demo_ratio is None:
+        return replay_buffer_class, replay_buffer_kwargs
+    ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
+    if replay_buffer_class not in (None, DemoMixReplayBuffer):
+        assert replay_buffer_class is not None
+        raise ValueError(
+            f"demo_ratio={demo_ratio} uses a DemoMixReplayBuffer; it cannot go with "
+            f"replay_buffer_class={replay_buffer_class.__name__}"
+        )
+    if replay_buffer_kwargs and "demo_ratio" in replay_buffer_kwargs:
+        raise ValueError("demo_ratio is given both as an argument and in replay_buffer_kwargs; give it once")
+    return DemoMixReplayBuffer, {**(replay_buffer_kwargs or {}), "demo_ratio": ratio}
 
 
 class DemoLearnerMixin:

@@ -261,7 +261,7 @@ def test_expert_succeeds_on_a_few_scenes(state_env):
 def test_bad_demo_files_are_rejected(tmp_path: Path, state_env):
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"not a zip file")
-    with pytest.raises(DemoFormatError, match="not a readable"):
+    with pytest.raises(DemoFormatError, match="not a demo file"):
         gym.make("DGQL/BinGraspState-v0", demos=garbage)
     with pytest.raises(FileNotFoundError):
         gym.make("DGQL/BinGraspState-v0", demos=tmp_path / "missing.npz")

@@ -11,13 +11,13 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 import dgql_envs
 from dgql_envs.demos import DemoMismatchError, load_demos
+from dgql_envs.shipped import resolve_demo_path
 from dgql_sb3.buffers import (
     DemoMixReplayBuffer,
     DemoTransitions,
     add_demos_to_buffer,
     add_transitions,
     demo_transitions,
-    resolve_demo_path,
 )
 from tests.point_reach import controller_demos
 
@@ -106,7 +106,20 @@ def test_memory_optimised_buffers_are_refused() -> None:
         add_transitions(buffer, demo_transitions(LINE))
 
 
-def test_relative_demo_paths_resolve_from_the_repository(tmp_path, monkeypatch) -> None:
+def test_relative_demo_paths_resolve_to_the_shipped_sets(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
-    assert resolve_demo_path(LINE) == dgql_envs.DEMOS_DIR.parent / LINE
+    assert resolve_demo_path(LINE) == dgql_envs.shipped_demos("linegrid.npz")
     assert len(demo_transitions(LINE)) == 19
+
+
+def test_demo_ratio_gives_the_demo_mix_buffer_and_refuses_another_class() -> None:
+    from dgql_sb3 import CQLDQN
+    from dgql_sb3.buffers import DemoMixReplayBuffer, demo_mix_buffer
+
+    model = CQLDQN("MlpPolicy", "DGQL/LineGrid-v0", demos=LINE, demo_ratio=0.25, policy_kwargs={"net_arch": [8]})
+    assert isinstance(model.replay_buffer, DemoMixReplayBuffer) and model.replay_buffer.demo_ratio == 0.25
+    assert demo_mix_buffer(None, ReplayBuffer, {"x": 1}) == (ReplayBuffer, {"x": 1})
+    with pytest.raises(ValueError, match="cannot go with replay_buffer_class=ReplayBuffer"):
+        demo_mix_buffer(0.5, ReplayBuffer, None)
+    with pytest.raises(ValueError, match="give it once"):
+        demo_mix_buffer(0.5, None, {"demo_ratio": 0.5})

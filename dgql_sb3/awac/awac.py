@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorch
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
+from dgql_envs.replay import finite_number
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.awac.policies import (
     AWACActor,
@@ -23,7 +24,7 @@ from dgql_sb3.awac.policies import (
     MlpPolicy,
     MultiInputPolicy,
 )
-from dgql_sb3.buffers import DemoLearnerMixin
+from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
@@ -63,6 +64,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         replay_buffer_kwargs: its kwargs.
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        demo_ratio: fraction of each batch drawn from the demos (a
+            :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`); ``None``: demos among the online data.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ``n_critics``, ...).
@@ -103,6 +106,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         replay_buffer_kwargs: dict[str, Any] | None = None,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
+        demo_ratio: float | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -111,14 +115,15 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if awac_lambda <= 0:
-            raise ValueError(f"awac_lambda must be > 0, got {awac_lambda}")
-        if max_weight <= 0:
-            raise ValueError(f"max_weight must be > 0, got {max_weight}")
+        for name, value in (("awac_lambda", awac_lambda), ("max_weight", max_weight)):
+            if finite_number(name, value) <= 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
         if n_action_samples < 1 or offline_steps < 0:
             raise ValueError(
                 f"need n_action_samples >= 1 and offline_steps >= 0, got {n_action_samples}, {offline_steps}"
             )
+        self.demo_ratio = demo_ratio
+        buffer_class, buffer_kwargs = demo_mix_buffer(demo_ratio, replay_buffer_class, replay_buffer_kwargs)
         super().__init__(
             policy,
             env,
@@ -130,8 +135,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
             gamma,
             train_freq,
             gradient_steps,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
+            replay_buffer_class=buffer_class,
+            replay_buffer_kwargs=buffer_kwargs,
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,

@@ -125,7 +125,7 @@ def summarise(args: Args) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for env_id in args.envs:
-        runs = {reuse: [] for reuse in (False, True)}
+        runs: dict[bool, list[Any]] = {reuse: [] for reuse in (False, True)}
         for reuse in (False, True):
             for seed in range(RUNS[env_id][2]):
                 path = job_path(args, env_id, reuse, seed)
