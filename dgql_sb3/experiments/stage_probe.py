@@ -60,18 +60,19 @@ def main(argv: list[str] | None = None) -> None:
         rows["Q(greedy)"].append(q_first_head(model, obs, greedy))
         rows["greedy closes"].append(float(greedy[4] > 0))
         rows["greedy terminates"].append(float(greedy[5] > 0))
-        rows["success: terminate"].append(env.step(TERMINATE)[1])
+        rows["success: terminate"].append(float(env.step(TERMINATE)[1]))
         env.reset(seed=1000 + i)
         lifted, *_ = env.step(LIFT_CLOSED)
         rows["Q(terminate) after a lift"].append(q_first_head(model, lifted, TERMINATE))
-        rows["success: lift, terminate"].append(env.step(TERMINATE)[1])
+        rows["success: lift, terminate"].append(float(env.step(TERMINATE)[1]))
         obs, _ = env.reset(seed=1000 + i)
         done, reward = False, 0.0
         while not done:
             action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, step_reward, terminated, truncated, _ = env.step(action)
+            reward = float(step_reward)
             done = terminated or truncated
-        rows["success: greedy"].append(float(reward))
+        rows["success: greedy"].append(reward)
     print(f"{args.model} at stage {args.stage} of {kwargs.get('num_stages')}, {args.episodes} starts:")
     for name, values in rows.items():
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")

@@ -124,7 +124,7 @@ def summarise(args: Args) -> str:
         "| env | stage | mode | reached | policy steps | wall s | replayed steps (run) | restored starts (run) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for env_id in args.envs:
+    for env_id in RUNS:  # every env with finished jobs, whichever this invocation ran
         runs: dict[bool, list[Any]] = {reuse: [] for reuse in (False, True)}
         for reuse in (False, True):
             for seed in range(RUNS[env_id][2]):
