@@ -134,7 +134,9 @@ def summarise(args: Args) -> str:
         if not runs[False] and not runs[True]:
             continue
         num_stages = (runs[False] or runs[True])[0]["num_stages"]
-        for stage in sorted({num_stages - 1, (3 * num_stages) // 4, num_stages // 2, num_stages // 4, 0}, reverse=True):
+        lowest = min(r["final_stage"] for r in runs[False] + runs[True])  # the furthest any run got
+        stages = {num_stages - 1, (3 * num_stages) // 4, num_stages // 2, num_stages // 4, 0, lowest}
+        for stage in sorted(stages, reverse=True):
             for reuse in (False, True):
                 done = [r["reached"][str(stage)] for r in runs[reuse] if str(stage) in r["reached"]]
                 replay = _spread([r["replay_steps"] for r in runs[reuse]])
