@@ -5,7 +5,8 @@
   :class:`QErrorCallback` measures value propagation on the gridworlds against their exact Q*.
 - Algorithms, one folder each in SB3's shape: :class:`QTOpt` (CEM Q-learning for ``Box`` actions,
   the paper's Q-learning for BinGrasp), :class:`BC`, :class:`CQLDQN` / :class:`CQLQTOpt`,
-  :class:`AWAC`. ``python -m dgql_sb3.zoo train ...`` adds them to rl_zoo3.
+  :class:`AWAC`, and tabular :class:`QLearning` (the paper's "standard Q-learning" on the
+  gridworlds). ``python -m dgql_sb3.zoo train ...`` adds them to rl_zoo3.
 - :mod:`dgql_sb3.buffers`: demonstrations into replay buffers.
 """
 
@@ -23,6 +24,7 @@ from dgql_sb3.callbacks import (
     q_values,
 )
 from dgql_sb3.cql import CQLDQN, CQLQTOpt
+from dgql_sb3.qlearning import QLearning
 from dgql_sb3.qtopt import QTOpt
 
 __all__ = [
@@ -34,6 +36,7 @@ __all__ = [
     "CurriculumRecord",
     "DemoMixReplayBuffer",
     "QErrorCallback",
+    "QLearning",
     "QTOpt",
     "SuccessEvalCallback",
     "add_demos_to_buffer",

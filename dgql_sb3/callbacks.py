@@ -7,6 +7,7 @@ with ``DummyVecEnv`` and ``SubprocVecEnv`` and through any Gymnasium wrappers.
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,12 +15,16 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_wrapper
 
 #: Attribute under which the curriculum stage is stored on the model, so that it is saved with it.
 STAGE_ATTRIBUTE = "dgql_curriculum_stage"
+#: Attribute under which the training-episode window (outcomes at the current stage) is stored on the model.
+WINDOW_ATTRIBUTE = "dgql_curriculum_window"
+#: The ways :class:`CurriculumCallback` can measure success at a stage.
+STAGE_CHECKS = ("evaluation", "training")
 
 
 def evaluate_success(
@@ -70,18 +75,35 @@ def make_eval_env_like(training_env: VecEnv, seed: int | None = None) -> VecEnv:
 
 
 class CurriculumCallback(BaseCallback):
-    """Evaluate at the current stage and step the DGQL curriculum back once success >= ``threshold``.
+    """Decide the DGQL stage and step the curriculum back once success at stage ``L`` >= ``threshold``.
 
-    Paper, Algorithm 1, lines 19-22: every ``eval_freq`` calls (or, with ``eval_every_episodes``,
-    after every that many finished training episodes, as in Algorithm 1 where it is 1), run
-    ``n_eval_episodes`` in the eval env at stage ``L``; if the success rate is at least ``threshold``
-    (beta) and ``L > 0``, move every training and eval env to ``L - 1`` (one stage per evaluation).
-    The stage is stored on the model (``model.dgql_curriculum_stage``), so a saved and reloaded
-    model resumes at its stage.
+    Two ways to measure success at the current stage ``L``:
 
-    Logged: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps`` (replayed
-    env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on curriculum
-    evaluations so far). ``history`` keeps one :class:`CurriculumRecord` per evaluation.
+    - ``stage_check="evaluation"`` (default; paper, Algorithm 1, lines 19-22): every ``eval_freq``
+      calls (or, with ``eval_every_episodes``, after every that many finished training episodes, as
+      in Algorithm 1 where it is 1), run ``n_eval_episodes`` in the eval env at stage ``L`` with the
+      greedy policy. These episodes cost env steps, counted in ``eval_steps``.
+    - ``stage_check="training"`` (as reverse-curriculum methods such as RFCL do): the success rate
+      of the last ``window`` **training episodes that started at stage** ``L`` (``info["is_success"]``
+      at each episode end). No evaluation episode is run and no eval env is built (``eval_steps``
+      stays 0). The window is emptied at every stage change, and an episode that was already under
+      way when the stage changed belongs to the old stage and is not counted. The training
+      episodes are judged **as played, exploration included**: with epsilon-greedy behaviour a
+      random action can cost an episode that the greedy policy would have won, so the window's
+      success rate estimates the behaviour policy's, which is at or below the greedy policy's
+      whenever random actions only hurt. The curriculum therefore moves more cautiously than with
+      greedy evaluations while epsilon is large; lower ``threshold`` or epsilon to compensate. The
+      window's outcomes are stored on the model too (``model.dgql_curriculum_window``), so a saved
+      and reloaded model resumes with its stage and its partly filled window.
+
+    In either mode, if the success rate is at least ``threshold`` (beta) and ``L > 0``, every
+    training (and eval) env moves to ``L - 1`` (one stage per check). The stage is stored on the
+    model (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage.
+
+    Logged at every check: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps``
+    (replayed env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on
+    curriculum evaluations so far). ``history`` keeps one :class:`CurriculumRecord` per check (in
+    the training mode: per counted training episode once the window is full).
 
     Args:
         threshold: beta, the success rate needed to move one stage back, in (0, 1].
@@ -92,6 +114,11 @@ class CurriculumCallback(BaseCallback):
         n_eval_episodes: episodes per evaluation.
         eval_env: env to evaluate in; ``None`` rebuilds one from the training env's spec.
         deterministic: evaluate the greedy policy.
+        stage_check: ``"evaluation"`` (greedy evaluation episodes) or ``"training"`` (the window
+            of training episodes); ``eval_freq``, ``eval_every_episodes``, ``n_eval_episodes``,
+            ``eval_env`` and ``deterministic`` apply to the first only, ``window`` to the second.
+        window: in the training mode, the number of training episodes at the current stage whose
+            success rate decides (no decision before ``window`` of them have ended).
         verbose: 1 prints every stage change.
     """
 
@@ -103,11 +130,17 @@ class CurriculumCallback(BaseCallback):
         eval_env: gym.Env[Any, Any] | VecEnv | None = None,
         deterministic: bool = True,
         eval_every_episodes: int | None = None,
+        stage_check: str = "evaluation",
+        window: int = 10,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         if eval_every_episodes is not None and eval_every_episodes < 1:
             raise ValueError(f"eval_every_episodes must be >= 1 or None, got {eval_every_episodes}")
+        if stage_check not in STAGE_CHECKS:
+            raise ValueError(f"stage_check must be one of {STAGE_CHECKS}, got {stage_check!r}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1 training episodes, got {window}")
         self.eval_every_episodes = eval_every_episodes
         self._episodes_since_eval = 0
         if not 0 < threshold <= 1:
@@ -120,11 +153,15 @@ class CurriculumCallback(BaseCallback):
         self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
         self.deterministic = deterministic
+        self.stage_check = stage_check
+        self.window = window
         self._eval_env_arg = eval_env
         self.eval_env: VecEnv | None = None
         self.stage = -1
         self.eval_steps = 0
         self.history: list[CurriculumRecord] = []
+        self._outcomes: deque[bool] = deque(maxlen=window)
+        self._episode_start_stage: np.ndarray = np.zeros(0, dtype=np.int64)
 
     def _init_callback(self) -> None:
         assert self.training_env is not None
@@ -136,20 +173,31 @@ class CurriculumCallback(BaseCallback):
                 "CurriculumCallback needs curriculum envs: make the training env with demos=... "
                 "(e.g. gym.make('DGQL/LineGrid-v0', demos='demos/linegrid.npz'))"
             ) from None
-        if self._eval_env_arg is None:
-            seed = None if self.model.seed is None else self.model.seed + 10_000
-            self.eval_env = make_eval_env_like(self.training_env, seed=seed)
-        else:
-            self.eval_env = BaseAlgorithm._wrap_env(self._eval_env_arg)  # type: ignore[arg-type]
+        if self.stage_check == "evaluation":
+            if self._eval_env_arg is None:
+                seed = None if self.model.seed is None else self.model.seed + 10_000
+                self.eval_env = make_eval_env_like(self.training_env, seed=seed)
+            else:
+                self.eval_env = BaseAlgorithm._wrap_env(self._eval_env_arg)  # type: ignore[arg-type]
         saved = getattr(self.model, STAGE_ATTRIBUTE, None)
         self._apply_stage(int(saved) if saved is not None else int(min(stages)))
+        if self.stage_check == "training":
+            self._outcomes.clear()
+            self._outcomes.extend(getattr(self.model, WINDOW_ATTRIBUTE, None) or [])
+            self._store_window()
+        # The episodes under way when training starts began at the envs' stage before this call set it.
+        self._episode_start_stage = np.asarray(stages, dtype=np.int64)
 
     def _apply_stage(self, stage: int) -> None:
-        assert self.training_env is not None and self.eval_env is not None
+        assert self.training_env is not None
         self.training_env.env_method("set_curriculum_stage", stage)
-        self.eval_env.env_method("set_curriculum_stage", stage)
+        if self.eval_env is not None:
+            self.eval_env.env_method("set_curriculum_stage", stage)
         self.stage = stage
         setattr(self.model, STAGE_ATTRIBUTE, stage)
+
+    def _store_window(self) -> None:
+        setattr(self.model, WINDOW_ATTRIBUTE, list(self._outcomes))
 
     def replay_steps(self) -> int:
         """Env steps replayed so far in all training envs."""
@@ -166,16 +214,46 @@ class CurriculumCallback(BaseCallback):
         return True
 
     def _on_step(self) -> bool:
-        if not self._due():
-            return True
+        if self.stage_check == "training":
+            self._check_training_episodes()
+        elif self._due():
+            self._check_by_evaluation()
+        return True
+
+    def _check_by_evaluation(self) -> None:
         assert self.training_env is not None and self.eval_env is not None
         if isinstance(self.eval_env, VecNormalize) or unwrap_vec_wrapper(self.eval_env, VecNormalize):
             sync_envs_normalization(self.training_env, self.eval_env)
-        evaluated_stage = self.stage
         success, steps = evaluate_success(self.model, self.eval_env, self.n_eval_episodes, self.deterministic)
         self.eval_steps += steps
+        self._decide(success)
+
+    def _check_training_episodes(self) -> None:
+        """Count the training episodes that ended this step and began at the current stage."""
+        dones, infos = self.locals["dones"], self.locals["infos"]
+        for i in np.flatnonzero(dones):
+            started_at = self._episode_start_stage[i]
+            # The vec env has already reset env i, at the stage set before this call.
+            self._episode_start_stage[i] = self.stage
+            if started_at != self.stage:
+                continue
+            if "is_success" not in infos[i]:
+                raise KeyError(
+                    "stage_check='training' needs info['is_success'] at every episode end (DGQL envs set it; "
+                    "wrap other envs in dgql_envs.SuccessFromReturn)"
+                )
+            self._outcomes.append(bool(infos[i]["is_success"]))
+            self._store_window()
+            if len(self._outcomes) == self.window:
+                self._decide(float(np.mean(self._outcomes)))
+
+    def _decide(self, success: float) -> None:
+        """Move one stage back if ``success`` at the current stage reaches beta; record and log the check."""
+        evaluated_stage = self.stage
         if success >= self.threshold and self.stage > 0:
             self._apply_stage(self.stage - 1)
+            self._outcomes.clear()
+            self._store_window()
             if self.verbose >= 1:
                 print(f"curriculum: success {success:.2f} at stage {evaluated_stage}, now stage {self.stage}")
         replay = self.replay_steps()
@@ -188,7 +266,6 @@ class CurriculumCallback(BaseCallback):
         self.logger.record("curriculum/success", success)
         self.logger.record("curriculum/replay_steps", replay)
         self.logger.record("curriculum/eval_steps", self.eval_steps)
-        return True
 
 
 @dataclass(frozen=True)
@@ -262,11 +339,20 @@ class QErrorCallback(BaseCallback):
         return True
 
 
-class SuccessEvalCallback(BaseCallback):
+class SuccessEvalCallback(EventCallback):
     """Evaluate success from a fixed env (e.g. the true start) every ``eval_freq`` calls; log ``eval/success``.
 
-    ``history`` keeps ``(timesteps, success)`` pairs. Unlike SB3's ``EvalCallback`` it reads
-    ``info["is_success"]`` only and keeps its results in memory, for experiment scripts.
+    ``history`` keeps ``(timesteps, success)`` pairs and ``last_success`` the latest. Unlike SB3's
+    ``EvalCallback`` it reads ``info["is_success"]`` only and keeps its results in memory, for
+    experiment scripts; like it, ``callback_after_eval`` is called after every evaluation (it can
+    read ``self.parent.last_success``) and stops training by returning False.
+
+    Args:
+        eval_env: the env to evaluate in.
+        eval_freq: evaluate every this many callback calls.
+        n_eval_episodes: greedy episodes per evaluation.
+        callback_after_eval: called after every evaluation.
+        verbose: 0 silent.
     """
 
     def __init__(
@@ -274,17 +360,22 @@ class SuccessEvalCallback(BaseCallback):
         eval_env: gym.Env[Any, Any] | VecEnv,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
+        callback_after_eval: BaseCallback | None = None,
         verbose: int = 0,
     ) -> None:
-        super().__init__(verbose)
+        super().__init__(callback_after_eval, verbose)
+        if eval_freq < 1 or n_eval_episodes < 1:
+            raise ValueError(f"eval_freq and n_eval_episodes must be >= 1, got {eval_freq}, {n_eval_episodes}")
         self.eval_env = BaseAlgorithm._wrap_env(eval_env)  # type: ignore[arg-type]
         self.eval_freq = eval_freq
         self.n_eval_episodes = n_eval_episodes
+        self.last_success = float("nan")
         self.history: list[tuple[int, float]] = []
 
     def _on_step(self) -> bool:
-        if self.n_calls % self.eval_freq == 0:
-            success, _ = evaluate_success(self.model, self.eval_env, self.n_eval_episodes)
-            self.history.append((self.num_timesteps, success))
-            self.logger.record("eval/success", success)
-        return True
+        if self.n_calls % self.eval_freq != 0:
+            return True
+        self.last_success, _ = evaluate_success(self.model, self.eval_env, self.n_eval_episodes)
+        self.history.append((self.num_timesteps, self.last_success))
+        self.logger.record("eval/success", self.last_success)
+        return self._on_event()

@@ -20,6 +20,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from dgql_sb3.awac import AWAC
 from dgql_sb3.bc import BC
 from dgql_sb3.cql import CQLDQN, CQLQTOpt
+from dgql_sb3.qlearning import QLearning
 from dgql_sb3.qtopt import QTOpt
 
 #: rl_zoo3 names of the dgql algorithms (each has ``hyperparams/<name>.yml``).
@@ -29,6 +30,7 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {
     "cql_dqn": CQLDQN,
     "cql_qtopt": CQLQTOpt,
     "awac": AWAC,
+    "qlearning": QLearning,
 }
 
 #: The repository's hyperparameter folder.

@@ -2,7 +2,8 @@
 #   plain DQN:  rl_zoo3 train --algo dqn --env DGQL/LineGrid-v0 --gym-packages dgql_envs -conf hyperparams/dqn.yml
 #   DGQL+DQN:   rl_zoo3 train --algo dqn --env DGQL/LineGridReplay-v0 --gym-packages dgql_envs -conf hyperparams/dqn.yml
 # The ...Replay-v0 ids load the shipped shortest-path demo (demos/*.npz); DGQL = DQN + CurriculumCallback.
-# The DQN and curriculum settings match dgql_sb3/experiments/value_propagation.py so results compare.
+# dgql_sb3/experiments/value_propagation.py reads its DQN and curriculum settings from this file
+# (exploration_fraction * n_timesteps = the steps over which epsilon decays, whatever the study's budget).
 
 default_gridworld: &gridworld
   policy: 'MlpPolicy'
@@ -17,7 +18,7 @@ default_gridworld: &gridworld
   tau: 0.02
   exploration_initial_eps: 1.0
   exploration_final_eps: 0.1
-  policy_kwargs: "dict(net_arch=[64, 64])"
+  policy_kwargs: {net_arch: [64, 64]}
 
 DGQL/RoomsGrid-v0:
   <<: *gridworld
@@ -36,6 +37,8 @@ DGQL/RoomsGridReplay-v0:
         eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
         eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10
+        stage_check: evaluation # or `training`: decide from the last `window` training episodes, no eval steps
+        window: 10
 
 DGQL/LineGrid-v0:
   <<: *gridworld
@@ -54,6 +57,8 @@ DGQL/LineGridReplay-v0:
         eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
         eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10
+        stage_check: evaluation # or `training`: decide from the last `window` training episodes, no eval steps
+        window: 10
 
 DGQL/MazeGrid-v0:
   <<: *gridworld
@@ -72,3 +77,5 @@ DGQL/MazeGridReplay-v0:
         eval_every_episodes: 1  # Algorithm 1: evaluate the stage after every training episode
         eval_freq: 100          # ... and every 100 steps once at stage 0, for the log
         n_eval_episodes: 10
+        stage_check: evaluation # or `training`: decide from the last `window` training episodes, no eval steps
+        window: 10

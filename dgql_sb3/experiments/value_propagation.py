@@ -1,20 +1,29 @@
-"""The value-propagation study (paper Figures 1 and 4a): DGQL+DQN versus plain DQN on every gridworld.
+"""The value-propagation study (paper Figures 1 and 4a): DGQL against its base algorithm on every gridworld.
 
-Run: ``python -m dgql_sb3.experiments.value_propagation`` (defaults: all layouts, 5 seeds, about
-15-25 minutes on 2 cores). ``--quick`` runs a tiny smoke version. Writes, under ``--out``:
+Two base algorithms, each with and without DGQL: tabular Q-learning (the paper's "standard
+Q-learning", :class:`dgql_sb3.QLearning`) and DQN. DGQL runs twice, once per way of deciding a
+curriculum stage: ``evaluation`` (greedy evaluation episodes after every training episode,
+Algorithm 1) and ``training`` (the last 10 training episodes that started at the stage, no extra
+episodes). Every hyperparameter comes from ``hyperparams/qlearning.yml`` and ``hyperparams/dqn.yml``
+(plain ids for the baselines, ``...Replay-v0`` ids for DGQL, whose ``CurriculumCallback`` entry
+gives beta, the evaluation schedule and the window); the script adds only the study's budgets.
 
-- ``value_propagation.png``: per layout, (a) mean |Q - Q*| over non-terminal states and (b) success
-  from the true start, both against env steps (DGQL's replayed steps included), median over
-  seeds with an interquartile band;
-- ``value_propagation.md``: the table of env steps to reach success >= 0.8 from the true start,
-  with replayed steps shown separately, and Q-error at equal env steps;
-- ``value_propagation.json``: every measurement of every run.
+Run: ``python -m dgql_sb3.experiments.value_propagation`` (``make study``; Q-learning on all four
+layouts, DQN on the three shipped ones, 5 seeds, about 12-15 minutes on 2 cores); ``--full`` adds DQN
+on the 40-cell line grid. ``--quick`` is a smoke run. Writes, under ``--out``:
 
-Both methods use the same DQN hyperparameters (`hyperparams/dqn.yml`, gridworld entries); DGQL adds
-the demo curriculum (one shortest-path demo, K = shortest path + 1, beta = 0.8, paper A.1.1).
-Env steps are policy steps plus replayed steps; the env steps spent in curriculum evaluations are
-counted and reported in their own column (the success-from-the-true-start measurements that draw the
-curves are not part of either method and are not counted).
+- ``value_propagation.md``: env steps to success >= 0.8 from the true start, every env step
+  counted in one total (policy steps + replayed steps + stage-evaluation steps) with its parts, and
+  Q-error at equal env steps;
+- ``value_propagation.png``: per layout and algorithm, mean |Q - Q*| and true-start success against
+  env steps, median and interquartile band over seeds;
+- ``value_propagation.json``: every measurement of every run;
+- ``value_propagation_summary.json``: one entry per layout x method x stage check (see :func:`summary_entries`).
+
+Success from the true start is measured by one greedy episode (the envs and the greedy policies
+are deterministic) every ``--measure-every`` policy steps; those measurements draw the curves and
+are not counted as any method's env steps. A run stops early once it has been solved at three
+measurements in a row after ``--min-steps`` policy steps.
 """
 
 from __future__ import annotations
@@ -32,69 +41,66 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 SOLVED = 0.8
+ALGORITHMS = ("qlearning", "dqn")
+ALGORITHM_NAMES = {"qlearning": "Q-learning", "dqn": "DQN"}
+STAGE_CHECKS = ("evaluation", "training")
+SHIPPED_LAYOUTS = ("DGQL/RoomsGrid-v0", "DGQL/LineGrid-v0", "DGQL/MazeGrid-v0")
 
 
 @dataclass
 class Args:
-    """Settings of the study; every field is a command-line flag (``--dqn-budget 50000``)."""
+    """Settings of the study; every field is a command-line flag (``--dqn-budget 50000``), its docstring the help."""
 
-    layouts: tuple[str, ...] = ("DGQL/RoomsGrid-v0", "DGQL/LineGrid-v0", "DGQL/MazeGrid-v0")
-    """gridworld ids; ``id:key=value`` makes a variant, e.g. ``DGQL/LineGrid-v0:length=40``"""
+    layouts: tuple[str, ...] = (*SHIPPED_LAYOUTS, "DGQL/LineGrid-v0:length=40")
+    """gridworld ids; ``id:key=value`` makes a variant, e.g. ``DGQL/LineGrid-v0:length=40`` (its own
+    shortest-path demo and a time limit of twice its cells)"""
+    algorithms: tuple[str, ...] = ALGORITHMS
+    """base algorithms, each run plain and with DGQL: qlearning, dqn"""
+    full: bool = False
+    """run DQN on every layout too (by default DQN runs on the shipped layouts only, which keeps
+    `make study` near 12-15 minutes; the 40-cell line grid adds about 15 minutes of DQN)"""
     seeds: int = 5
-    dgql_budget: int = 10_000
-    """policy steps of each DGQL run"""
+    """seeds per method, layout and stage check (seeds 0 .. n-1)"""
+    qlearning_budget: int = 200_000
+    """policy steps at most of every Q-learning run (the bound reported when a run never solves)"""
     dqn_budget: int = 150_000
-    """policy steps of each plain DQN run (also the lower bound reported when DQN never solves)"""
+    """policy steps at most of every DQN run (the bound reported when a run never solves)"""
+    min_steps: int = 10_000
+    """policy steps every run makes before it may stop early (the horizon of the Q-error table)"""
     measure_every: int = 250
-    """policy steps between Q-error and true-start success measurements, up to the DGQL budget
-    (10x sparser after it)"""
-    curriculum_eval_every_episodes: int = 1
-    """DGQL evaluates its stage after every this many training episodes (Algorithm 1: 1); 0 = use
-    --curriculum-eval-freq instead"""
-    curriculum_eval_freq: int = 100
-    """policy steps between stage evaluations when not per episode, and at stage 0"""
-    n_eval_episodes: int = 10
-    """episodes per curriculum evaluation"""
-    true_start_episodes: int = 1
-    """episodes per true-start measurement: the gridworlds and the greedy policy are deterministic,
-    so one episode from the fixed start decides success"""
-    threshold: float = SOLVED
-    replay_noise: float = 0.1
-    exploration_steps: int = 10_000
-    """steps over which epsilon decays from 1 to 0.1, equal for both methods whatever their budget"""
+    """policy steps between Q-error and true-start success measurements"""
+    exploration_steps: int = 0
+    """DQN only: steps over which epsilon decays from 1 to its final value; 0 takes them from the YAML
+    (exploration_fraction * n_timesteps), whatever the budget"""
     workers: int = 2
+    """parallel processes (one run each)"""
     out: Path = Path("docs")
+    """folder for the table, plot and JSON files"""
     quick: bool = False
-    """a smoke run: 1 layout, 2 seeds, tiny budgets (for tests)"""
+    """a smoke run: the first layout, 2 seeds, tiny budgets (for tests)"""
 
 
-# The DQN settings shared by both methods (kept equal to hyperparams/dqn.yml's gridworld entries).
-DQN_KWARGS: dict[str, Any] = dict(
-    learning_rate=1e-3,
-    buffer_size=50_000,
-    learning_starts=200,
-    batch_size=64,
-    gamma=0.99,
-    train_freq=1,
-    gradient_steps=1,
-    # Polyak target updates every step: value moves one cell back per few hundred steps, without the
-    # instability of frequent hard copies.
-    target_update_interval=1,
-    tau=0.02,
-    exploration_initial_eps=1.0,
-    exploration_final_eps=0.1,
-    policy_kwargs=dict(net_arch=[64, 64]),
-)
+@dataclass(frozen=True)
+class Job:
+    """One training run: ``algorithm`` on ``layout``, with DGQL when ``stage_checks`` is not ``"none"``."""
+
+    layout: str
+    algorithm: str
+    stage_checks: str
+    seed: int
 
 
 @dataclass
 class RunResult:
-    """The measurements of one training run."""
+    """The measurements of one training run, one entry per measurement."""
 
     layout: str
-    method: str
+    algorithm: str
+    stage_checks: str
+    """"evaluation" or "training" for DGQL, "none" for the base algorithm"""
     seed: int
     timesteps: list[int] = field(default_factory=list)
     replay_steps: list[int] = field(default_factory=list)
@@ -107,8 +113,23 @@ class RunResult:
     """stopped before its budget because it stayed solved (its curves are held at the last value)"""
 
     @property
+    def method(self) -> str:
+        """``"DGQL+DQN"``, ``"DQN"``, ``"DGQL+Q-learning"`` or ``"Q-learning"``."""
+        name = ALGORITHM_NAMES[self.algorithm]
+        return name if self.stage_checks == "none" else f"DGQL+{name}"
+
+    @property
     def env_steps(self) -> np.ndarray:
+        """Policy steps + replayed steps at every measurement."""
         return np.asarray(self.timesteps) + np.asarray(self.replay_steps)
+
+    @property
+    def total_steps(self) -> np.ndarray:
+        """Every env step: policy + replayed + stage-evaluation steps at every measurement."""
+        return self.env_steps + np.asarray(self.eval_steps)
+
+
+# -- hyperparameters ----------------------------------------------------------------------------------------
 
 
 def parse_layout(layout: str) -> tuple[str, dict[str, int]]:
@@ -123,8 +144,51 @@ def parse_layout(layout: str) -> tuple[str, dict[str, int]]:
     return env_id, kwargs
 
 
-def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> RunResult:
-    """Train DQN (``method="dqn"``) or DGQL+DQN (``"dgql"``) on ``layout`` and measure it."""
+def yaml_entry(algorithm: str, env_id: str) -> dict[str, Any]:
+    """The ``hyperparams/<algorithm>.yml`` entry of ``env_id``; raises ``KeyError`` naming the file if absent."""
+    from dgql_sb3.zoo import HYPERPARAMS_DIR
+
+    path = HYPERPARAMS_DIR / f"{algorithm}.yml"
+    config = yaml.safe_load(path.read_text())
+    if env_id not in config:
+        raise KeyError(f"{path} has no entry for {env_id!r}")
+    return dict(config[env_id])
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """What one run takes from the YAML: algorithm kwargs, env kwargs and the curriculum's kwargs."""
+
+    policy: str
+    algorithm_kwargs: dict[str, Any]
+    env_kwargs: dict[str, Any]
+    curriculum_kwargs: dict[str, Any] | None
+    exploration_steps: float
+
+
+def hyperparameters(algorithm: str, env_id: str, dgql: bool) -> Hyperparameters:
+    """Split the YAML entry (``...Replay-v0`` id for DGQL) into what the study passes where."""
+    entry = yaml_entry(algorithm, env_id.replace("-v0", "Replay-v0") if dgql else env_id)
+    policy = entry.pop("policy")
+    n_timesteps = float(entry.pop("n_timesteps"))
+    env_kwargs = dict(entry.pop("env_kwargs", {}) or {})
+    callbacks = entry.pop("callback", []) or []
+    curriculum = None
+    for item in callbacks:
+        (name, kwargs), = item.items()
+        if name.endswith("CurriculumCallback"):
+            curriculum = dict(kwargs)
+    if dgql and curriculum is None:
+        raise ValueError(f"hyperparams/{algorithm}.yml: the DGQL entry of {env_id} names no CurriculumCallback")
+    exploration_steps = float(entry.get("exploration_fraction", 0.0)) * n_timesteps
+    return Hyperparameters(policy, entry, env_kwargs, curriculum, exploration_steps)
+
+
+# -- one run ------------------------------------------------------------------------------------------------
+
+
+def train_one(job: Job, args: Args) -> RunResult:
+    """Train ``job`` and measure it every ``args.measure_every`` policy steps."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import DQN
@@ -133,177 +197,272 @@ def train_one(layout: str, method: str, seed: int, budget: int, args: Args) -> R
 
     import dgql_envs
     from dgql_envs.make_demos import gridworld_demo_set
-    from dgql_sb3.callbacks import CurriculumCallback, QErrorCallback, evaluate_success
+    from dgql_sb3.callbacks import CurriculumCallback, SuccessEvalCallback, q_error, q_values
+    from dgql_sb3.qlearning import QLearning
 
     torch.set_num_threads(1)
-    env_id, layout_kwargs = parse_layout(layout)
+    dgql = job.stage_checks != "none"
+    env_id, layout_kwargs = parse_layout(job.layout)
+    params = hyperparameters(job.algorithm, env_id, dgql)
     env_kwargs: dict[str, Any] = dict(layout_kwargs)
     if env_kwargs:  # a variant (e.g. a longer line grid): its own demo and time limit
         demos: Any = gridworld_demo_set(env_id, env_kwargs=env_kwargs)
         limit = gym.make(env_id, **env_kwargs).unwrapped.default_max_episode_steps  # type: ignore[attr-defined]
-        env_kwargs = {**env_kwargs, "max_episode_steps": limit}
+        env_kwargs["max_episode_steps"] = limit
     else:
         demos = dgql_envs.shipped_demos(dgql_envs.GRIDWORLDS[env_id][2])
-    if method == "dgql":
-        env = gym.make(env_id, demos=demos, replay_noise=args.replay_noise, **env_kwargs)
-    else:
-        env = gym.make(env_id, **env_kwargs)
-    kwargs = dict(DQN_KWARGS, exploration_fraction=min(1.0, args.exploration_steps / budget))
-    model = DQN("MlpPolicy", env, seed=seed, **kwargs)
-    true_start = BaseAlgorithm._wrap_env(gym.make(env_id, **env_kwargs))  # no demos: the true start
-    true_start.seed(seed + 20_000)
-    result = RunResult(layout, method, seed)
+    env = gym.make(env_id, demos=demos, **params.env_kwargs, **env_kwargs) if dgql else gym.make(env_id, **env_kwargs)
+    budget = args.qlearning_budget if job.algorithm == "qlearning" else args.dqn_budget
+    algorithm_kwargs = dict(params.algorithm_kwargs)
+    exploration_steps = args.exploration_steps or params.exploration_steps
+    if "exploration_fraction" in algorithm_kwargs:  # the YAML's decay in steps, whatever the budget
+        algorithm_kwargs["exploration_fraction"] = min(1.0, exploration_steps / budget)
+    algorithm_class = QLearning if job.algorithm == "qlearning" else DQN
+    model = algorithm_class(params.policy, env, seed=job.seed, **algorithm_kwargs)
     curriculum = (
-        CurriculumCallback(
-            args.threshold, args.curriculum_eval_freq, args.n_eval_episodes,
-            eval_every_episodes=args.curriculum_eval_every_episodes or None,
-        )
-        if method == "dgql"
+        CurriculumCallback(**{**(params.curriculum_kwargs or {}), "stage_check": job.stage_checks})
+        if dgql
         else None
     )
-    q_callback = QErrorCallback(eval_freq=budget + 1)  # measured by the recorder below
+    true_start = BaseAlgorithm._wrap_env(gym.make(env_id, **env_kwargs))  # no demos: the true start
+    true_start.seed(job.seed + 20_000)
+    result = RunResult(job.layout, job.algorithm, job.stage_checks, job.seed)
+    base = env.unwrapped
+    states = base.non_terminal_states()  # type: ignore[attr-defined]
+    q_star = base.optimal_q(model.gamma)[states]  # type: ignore[attr-defined]
 
     class Recorder(BaseCallback):
+        """Called after every true-start evaluation (``SuccessEvalCallback(callback_after_eval=...)``)."""
+
         def _on_step(self) -> bool:
-            every = args.measure_every * (1 if self.num_timesteps <= args.dgql_budget else 10)
-            if self.n_calls % every == 0:
-                result.timesteps.append(self.num_timesteps)
-                result.replay_steps.append(curriculum.replay_steps() if curriculum else 0)
-                result.eval_steps.append(curriculum.eval_steps if curriculum else 0)
-                result.stage.append(curriculum.stage if curriculum else 0)
-                result.q_error.append(q_callback.measure())
-                result.success.append(evaluate_success(self.model, true_start, args.true_start_episodes)[0])
-                # Past the DGQL horizon a run that stays solved has nothing left to show: stop it.
-                if self.num_timesteps > args.dgql_budget and min(result.success[-3:]) >= SOLVED:
-                    result.stopped_solved = True
-                    return False
+            assert self.parent is not None and self.training_env is not None
+            result.timesteps.append(self.num_timesteps)
+            result.replay_steps.append(curriculum.replay_steps() if curriculum else 0)
+            result.eval_steps.append(curriculum.eval_steps if curriculum else 0)
+            result.stage.append(curriculum.stage if curriculum else 0)
+            result.q_error.append(q_error(q_values(self.model, states), q_star))
+            result.success.append(self.parent.last_success)  # type: ignore[attr-defined]
+            if self.num_timesteps >= args.min_steps and min(result.success[-3:]) >= SOLVED:
+                result.stopped_solved = True
+                return False
             return True
 
-    callbacks: list[BaseCallback] = [c for c in (curriculum, q_callback, Recorder()) if c is not None]
+    measure = SuccessEvalCallback(true_start, args.measure_every, n_eval_episodes=1, callback_after_eval=Recorder())
     start = time.perf_counter()
-    model.learn(budget, callback=callbacks)
+    model.learn(budget, callback=[c for c in (curriculum, measure) if c is not None])
     result.seconds = time.perf_counter() - start
     return result
 
 
-def _run(job: tuple[str, str, int, int, Args]) -> RunResult:
-    return train_one(*job)
+def _run(job_and_args: tuple[Job, Args]) -> RunResult:
+    return train_one(*job_and_args)
+
+
+def jobs(args: Args) -> list[Job]:
+    """Every run of the study: per algorithm and layout, the baseline and DGQL with each stage check."""
+    return [
+        Job(layout, algorithm, checks, seed)
+        for algorithm in args.algorithms
+        for layout in args.layouts
+        if algorithm != "dqn" or args.full or args.quick or layout in SHIPPED_LAYOUTS
+        for checks in ("none", *STAGE_CHECKS)
+        for seed in range(args.seeds)
+    ]
+
+
+# -- tables -------------------------------------------------------------------------------------------------
 
 
 def steps_to_solve(run: RunResult) -> tuple[int, int, int] | None:
-    """(policy steps, replay steps, curriculum-eval steps) at the first measurement with success >= 0.8."""
+    """(policy steps, replay steps, stage-evaluation steps) at the first measurement with success >= 0.8."""
     for t, r, e, s in zip(run.timesteps, run.replay_steps, run.eval_steps, run.success):
         if s >= SOLVED:
             return t, r, e
     return None
 
 
-def _median_or_bound(values: list[int | None], bounds: list[int]) -> tuple[float, bool]:
-    """Median where an unsolved run counts as its total env steps; True when the median is a lower bound."""
-    filled = [bound if v is None else v for v, bound in zip(values, bounds)]
-    median = float(np.median(filled))
-    unsolved = sum(v is None for v in values)
-    return median, unsolved > len(values) / 2
+@dataclass(frozen=True)
+class GroupCost:
+    """The env steps a group of runs (one layout, method, stage check) needed to solve, medians over seeds.
+
+    A run that never solved counts at its last measurement (its budget), so where more than half did
+    not solve (``is_bound``) the medians are lower bounds.
+    """
+
+    solved: int
+    seeds: int
+    total: float
+    """policy + replay + stage-evaluation steps"""
+    env_steps: float
+    """policy + replay steps"""
+    replay: float
+    evals: float
+    low: float
+    high: float
+    """min and max of the total over the solved seeds (nan where none solved)"""
+
+    @property
+    def is_bound(self) -> bool:
+        return self.seeds - self.solved > self.seeds / 2
+
+
+def group_cost(group: list[RunResult]) -> GroupCost:
+    """Medians of the env steps to solve over ``group``'s seeds (see :class:`GroupCost`)."""
+    parts = []
+    for run in group:
+        solved = steps_to_solve(run)
+        t, r, e = solved if solved else (run.timesteps[-1], run.replay_steps[-1], run.eval_steps[-1])
+        parts.append((t + r + e, t + r, r, e, solved is not None))
+    table = np.array(parts, dtype=np.float64)
+    solved_totals = table[table[:, 4] == 1, 0]
+    low, high = (solved_totals.min(), solved_totals.max()) if len(solved_totals) else (np.nan, np.nan)
+    total, env_steps, replay, evals = np.median(table[:, :4], axis=0)
+    return GroupCost(int(table[:, 4].sum()), len(group), total, env_steps, replay, evals, low, high)
+
+
+def _groups(runs: list[RunResult]) -> dict[tuple[str, str, str], list[RunResult]]:
+    """Runs keyed by (layout, algorithm, stage check), in the order they first appear."""
+    groups: dict[tuple[str, str, str], list[RunResult]] = {}
+    for run in sorted(runs, key=lambda r: (r.algorithm != "qlearning", r.stage_checks != "none", r.seed)):
+        groups.setdefault((run.layout, run.algorithm, run.stage_checks), []).append(run)
+    return groups
+
+
+def _steps_cell(cost: GroupCost) -> str:
+    if cost.is_bound:
+        return f">= {cost.total:,.0f} (budget)"
+    cell = f"{cost.total:,.0f} [{cost.low:,.0f}, {cost.high:,.0f}]"
+    unsolved = cost.seeds - cost.solved
+    return cell + (f" ({unsolved} unsolved counted at their budget)" if unsolved else "")
+
+
+def _ratio_cell(baseline: GroupCost, dgql: GroupCost) -> str:
+    if dgql.is_bound:
+        return "n/a (DGQL unsolved)"
+    return f"{'>= ' if baseline.is_bound else ''}{baseline.total / dgql.total:.1f}x"
+
+
+def cost_table(runs: list[RunResult], args: Args) -> list[str]:
+    """The markdown table of env steps to solve, one row per layout x method x stage check."""
+    lines = [
+        "| layout | method | stage checks | solved | all env steps | of which replay | of which stage evals "
+        "| baseline / DGQL |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    groups = _groups(runs)
+    for (layout, algorithm, checks), group in groups.items():
+        cost = group_cost(group)
+        baseline = group_cost(groups[(layout, algorithm, "none")]) if (layout, algorithm, "none") in groups else None
+        ratio = _ratio_cell(baseline, cost) if checks != "none" and baseline else ""
+        lines.append(
+            f"| {layout} | {group[0].method} | {checks} | {cost.solved}/{cost.seeds} | {_steps_cell(cost)} "
+            f"| {cost.replay:,.0f} | {cost.evals:,.0f} | {ratio} |"
+        )
+    return lines
+
+
+def q_error_table(runs: list[RunResult], args: Args) -> list[str]:
+    """Median Q-error at equal env steps (policy + replay), one row per layout x method x stage check."""
+    checkpoints = [c for c in (1_000, 2_500, 5_000, 10_000) if c <= args.min_steps]
+    lines = [
+        "| layout | method | stage checks | " + " | ".join(f"{c:,} env steps" for c in checkpoints) + " |",
+        "|---|---|---|" + "---|" * len(checkpoints),
+    ]
+    for (layout, _, checks), group in _groups(runs).items():
+        cells = []
+        for c in checkpoints:
+            values = [float(np.interp(c, r.env_steps, r.q_error)) for r in group if r.env_steps[-1] >= c]
+            cells.append(f"{np.median(values):.4f}" if values else "-")
+        lines.append(f"| {layout} | {group[0].method} | {checks} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def summarise(runs: list[RunResult], args: Args) -> str:
-    """The markdown report: steps-to-solve table and Q-error at equal env steps."""
+    """The markdown report."""
+    budgets = ", ".join(f"{ALGORITHM_NAMES[a]} {getattr(args, a + '_budget'):,}" for a in args.algorithms)
     lines = [
-        "# Value propagation: DGQL+DQN vs DQN on the gridworlds",
+        "# Value propagation: DGQL against Q-learning and DQN on the gridworlds",
         "",
-        f"Seeds: {args.seeds} per method and layout. DQN budget {args.dqn_budget:,} policy steps, DGQL budget "
-        f"{args.dgql_budget:,} policy steps. Success is measured from the true start (no replay), "
-        f"{args.true_start_episodes} greedy episode(s) every {args.measure_every} policy steps up to "
-        f"{args.dgql_budget:,}, then every {10 * args.measure_every} (the envs and the greedy policy are "
-        "deterministic, so one episode decides). "
-        "*Env steps* = policy steps + replayed steps. Curriculum-evaluation steps (DGQL's stage checks, "
-        f"{args.n_eval_episodes} episodes after every "
-        + (f"{args.curriculum_eval_every_episodes} training episode(s)" if args.curriculum_eval_every_episodes
-           else f"{args.curriculum_eval_freq} steps")
-        + ", as in Algorithm 1) are shown apart, and the last column also gives the ratio with them counted "
-        "as DGQL's cost.",
+        f"Seeds: {args.seeds} per layout, method and stage check. Budgets (policy steps per run): {budgets}. "
+        "Hyperparameters: `hyperparams/qlearning.yml` and `hyperparams/dqn.yml` (plain ids for the baselines, "
+        "`...Replay-v0` ids for DGQL). Success is measured from the true start (no replay), one greedy episode "
+        f"every {args.measure_every} policy steps (the envs and greedy policies are deterministic); a run stops "
+        f"once solved at three measurements in a row after {args.min_steps:,} policy steps.",
+        "",
+        "*All env steps* = policy steps + replayed steps + stage-evaluation steps (DGQL's greedy episodes at "
+        "its stage; 0 with training-episode checks), up to the first measurement with success >= 0.8 from "
+        "the true start. Stage checks: *evaluation* = 10 greedy episodes after every training episode "
+        "(Algorithm 1); *training* = the last 10 training episodes that started at the stage, exploration "
+        "included. *Baseline / DGQL* divides the baseline's all-env-steps by DGQL's.",
         "",
         "## Env steps to reach success >= 0.8 from the true start (median [min, max] over seeds)",
         "",
-        "| layout | method | solved | env steps (incl. replay) | of which replay | curriculum-eval steps "
-        "| DQN / DGQL | same, eval steps counted |",
-        "|---|---|---|---|---|---|---|---|",
+        *cost_table(runs, args),
+        "",
+        "*(budget)*: more than half of the seeds never reached 0.8 within the budget; unsolved seeds count "
+        "at their budget, so the median is a lower bound and so is a ratio marked >=.",
+        "",
+        "## Mean |Q(s,a) - Q*(s,a)| over non-terminal states at equal env steps (policy + replay; median over seeds)",
+        "",
+        *q_error_table(runs, args),
+        "",
+        f"Training time, all runs: {sum(r.seconds for r in runs) / 60:.1f} CPU-minutes.",
     ]
-    for layout in args.layouts:
-        medians = {}
-        dgql_with_eval = float("nan")
-        for method in ("dgql", "dqn"):
-            group = [r for r in runs if r.layout == layout and r.method == method]
-            solved = [steps_to_solve(r) for r in group]
-            totals = [None if s is None else s[0] + s[1] for s in solved]
-            median, is_bound = _median_or_bound(totals, [int(r.env_steps[-1]) for r in group])
-            medians[method] = (median, is_bound)
-            got = [t for t in totals if t is not None]
-            spread = f" [{min(got):,}, {max(got):,}]" if got else ""
-            replay = [s[1] for s in solved if s is not None]
-            evals = [s[2] for s in solved if s is not None]
-            cell = f">= {median:,.0f} (budget)" if is_bound else f"{median:,.0f}{spread}"
-            if not is_bound and len(got) < len(group):
-                cell += f" ({len(group) - len(got)} unsolved counted at their budget)"
-            if method == "dgql":
-                with_eval = [None if s is None else s[0] + s[1] + s[2] for s in solved]
-                ends = [int(r.env_steps[-1] + r.eval_steps[-1]) for r in group]
-                dgql_with_eval = _median_or_bound(with_eval, ends)[0]
-            lines.append(
-                f"| {layout} | {'DGQL+DQN' if method == 'dgql' else 'DQN'} | {len(got)}/{len(group)} | {cell} | "
-                f"{np.median(replay) if replay else 0:,.0f} | {np.median(evals) if evals else 0:,.0f} | | |"
-            )
-        dgql_median, dgql_bound = medians["dgql"]
-        dqn_median, dqn_bound = medians["dqn"]
-        bound = ">= " if dqn_bound else ""
-        ratio = "n/a" if dgql_bound else f"{bound}{dqn_median / dgql_median:.1f}x"
-        ratio_eval = "n/a" if dgql_bound else f"{bound}{dqn_median / dgql_with_eval:.2f}x"
-        lines[-1] = lines[-1][: -len(" | |")] + f" {ratio} | {ratio_eval} |"
-    lines += [
-        "",
-        "Where DQN is marked *(budget)*, more than half of its seeds never reached 0.8 within the budget, so "
-        "the budget is a lower bound on its steps and the ratio a lower bound too.",
-        "",
-        "## Mean |Q(s,a) - Q*(s,a)| over non-terminal states at equal env steps (median over seeds)",
-        "",
-    ]
-    checkpoints = [c for c in (1_000, 2_500, 5_000, 10_000, 20_000) if c <= args.dgql_budget]
-    lines.append("| layout | method | " + " | ".join(f"{c:,} steps" for c in checkpoints) + " |")
-    lines.append("|---|---|" + "---|" * len(checkpoints))
-    for layout in args.layouts:
-        for method in ("dgql", "dqn"):
-            group = [r for r in runs if r.layout == layout and r.method == method]
-            cells = []
-            for c in checkpoints:
-                values = [float(np.interp(c, r.env_steps, r.q_error)) for r in group if r.env_steps[-1] >= c]
-                cells.append(f"{np.median(values):.4f}" if values else "-")
-            lines.append(
-                f"| {layout} | {'DGQL+DQN' if method == 'dgql' else 'DQN'} | " + " | ".join(cells) + " |"
-            )
-    seconds = sum(r.seconds for r in runs)
-    lines += ["", f"Training time, all runs: {seconds / 60:.1f} CPU-minutes."]
     return "\n".join(lines) + "\n"
 
 
+def summary_entries(runs: list[RunResult]) -> list[dict[str, Any]]:
+    """``value_propagation_summary.json``: one entry per layout x method x stage check.
+
+    Keys: ``layout``, ``method`` (``"DGQL+Q-learning"``, ``"Q-learning"``, ``"DGQL+DQN"``, ``"DQN"``),
+    ``stage_checks`` (``"evaluation"``, ``"training"``, or ``"none"`` for a baseline), ``solved_seeds``,
+    ``seeds``, ``median_env_steps`` (policy + replay steps to success >= 0.8 from the true start),
+    ``median_replay_steps``, ``median_eval_steps`` (stage-evaluation steps, apart). Unsolved seeds
+    count at their budget, so with ``solved_seeds < seeds / 2`` the medians are lower bounds.
+    """
+    entries = []
+    for (layout, _, checks), group in _groups(runs).items():
+        cost = group_cost(group)
+        entries.append(
+            {
+                "layout": layout,
+                "method": group[0].method,
+                "stage_checks": checks,
+                "solved_seeds": cost.solved,
+                "seeds": cost.seeds,
+                "median_env_steps": cost.env_steps,
+                "median_replay_steps": cost.replay,
+                "median_eval_steps": cost.evals,
+            }
+        )
+    return entries
+
+
+# -- plot ---------------------------------------------------------------------------------------------------
+
+
 def plot(runs: list[RunResult], args: Args, path: Path) -> None:
-    """Q-error (top) and true-start success (bottom) against env steps, median and IQR over seeds."""
+    """Per layout and algorithm: Q-error (top) and true-start success (bottom) against all env steps."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(args.layouts), figsize=(4.5 * len(args.layouts), 7), squeeze=False)
-    horizon = max(max(r.env_steps[-1] for r in runs), args.measure_every)
-    grid = np.geomspace(args.measure_every, horizon, 300)
-    for col, layout in enumerate(args.layouts):
-        for method, colour in (("dgql", "tab:blue"), ("dqn", "tab:orange")):
-            group = [r for r in runs if r.layout == layout and r.method == method]
+    panels = sorted({(r.layout, r.algorithm) for r in runs}, key=lambda p: (p[1] != "qlearning", p[0]))
+    fig, axes = plt.subplots(2, len(panels), figsize=(4 * len(panels), 7), squeeze=False)
+    colours = {"none": "tab:orange", "evaluation": "tab:blue", "training": "tab:green"}
+    groups = _groups(runs)
+    for col, (layout, algorithm) in enumerate(panels):
+        for checks, colour in colours.items():
+            group = groups.get((layout, algorithm, checks), [])
+            if not group:
+                continue
+            horizon = max(max(r.total_steps[-1] for r in group), args.measure_every + 1)
+            grid = np.geomspace(args.measure_every, horizon, 200)
             for row, key in enumerate(("q_error", "success")):
                 curves = np.array(
                     [
-                        np.interp(
-                            grid, r.env_steps, getattr(r, key), right=None if r.stopped_solved else np.nan
-                        )
+                        np.interp(grid, r.total_steps, getattr(r, key), right=None if r.stopped_solved else np.nan)
                         for r in group
                     ]
                 )
@@ -311,91 +470,95 @@ def plot(runs: list[RunResult], args: Args, path: Path) -> None:
                 if not ok.any():
                     continue
                 low, median, high = np.percentile(curves[:, ok], [25, 50, 75], axis=0)
-                ax = axes[row, col]
-                ax.plot(grid[ok], median, color=colour, label="DGQL+DQN" if method == "dgql" else "DQN")
-                ax.fill_between(grid[ok], low, high, color=colour, alpha=0.25)
-        axes[0, col].set_title(layout.removeprefix("DGQL/"))
+                label = group[0].method + ("" if checks == "none" else f" ({checks} checks)")
+                axes[row, col].plot(grid[ok], median, color=colour, label=label)
+                axes[row, col].fill_between(grid[ok], low, high, color=colour, alpha=0.2)
+        axes[0, col].set_title(f"{layout.removeprefix('DGQL/')}, {ALGORITHM_NAMES[algorithm]}", fontsize=9)
         axes[0, col].set_ylabel("mean |Q - Q*|")
         axes[1, col].set_ylabel("success from true start")
         axes[1, col].set_ylim(-0.05, 1.05)
         for row in range(2):
             axes[row, col].set_xscale("log")
-            axes[row, col].set_xlabel("env steps (replay included)")
-        axes[0, col].legend()
-    fig.suptitle(f"DGQL vs DQN, median and interquartile range over {args.seeds} seeds")
+            axes[row, col].set_xlabel("all env steps (replay and stage evals included)")
+        axes[0, col].legend(fontsize=7)
+    fig.suptitle(f"DGQL vs its base algorithm, median and interquartile range over {args.seeds} seeds")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+# -- command line -------------------------------------------------------------------------------------------
+
+
+def _field_help() -> dict[str, str]:
+    """Each ``Args`` field's docstring (the string right after it in the class body), for ``--help``."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(Args)).body[0].body  # type: ignore[attr-defined]
+    helps = {}
+    for node, following in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr):
+            helps[node.target.id] = " ".join(str(following.value.value).split())  # type: ignore[attr-defined]
+    return helps
+
+
 def parse_args(argv: Sequence[str] | None = None) -> Args:
+    """The study's ``Args`` from the command line (every field of :class:`Args` is a flag)."""
     parser = argparse.ArgumentParser(
         prog="python -m dgql_sb3.experiments.value_propagation",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    helps = _field_help()
     for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
+        flag, text = "--" + f.name.replace("_", "-"), helps[f.name]
         if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true")
-        elif f.name == "layouts":
-            parser.add_argument(flag, nargs="+", default=list(Args.layouts))
+            parser.add_argument(flag, action="store_true", help=text)
+        elif f.name in ("layouts", "algorithms"):
+            choices = ALGORITHMS if f.name == "algorithms" else None
+            parser.add_argument(flag, nargs="+", default=list(f.default), choices=choices, help=text)  # type: ignore[arg-type]
         else:
             kind = {"int": int, "float": float, "Path": Path}[str(f.type)]
-            parser.add_argument(flag, type=kind, default=f.default)
+            parser.add_argument(flag, type=kind, default=f.default, help=f"{text} (default: {f.default})")
     namespace = parser.parse_args(argv)
-    args = Args(**{**vars(namespace), "layouts": tuple(namespace.layouts)})
+    args = Args(**{**vars(namespace), "layouts": tuple(namespace.layouts), "algorithms": tuple(namespace.algorithms)})
     if args.quick:
         args = dataclasses.replace(
-            args,
-            layouts=args.layouts[:1],
-            seeds=2,
-            dgql_budget=1_000,
-            dqn_budget=1_000,
+            args, layouts=args.layouts[:1], seeds=2, qlearning_budget=1_000, dqn_budget=1_000, min_steps=1_000,
             measure_every=250,
-            curriculum_eval_freq=100,
-            n_eval_episodes=3, curriculum_eval_every_episodes=0,
-        )
+        )  # fmt: skip
     return args
 
 
 def main(argv: Sequence[str] | None = None) -> list[RunResult]:
+    """Run the study and write its files."""
     args = parse_args(argv)
-    jobs = [
-        (layout, method, seed, args.dgql_budget if method == "dgql" else args.dqn_budget, args)
-        for layout in args.layouts
-        for method in ("dgql", "dqn")
-        for seed in range(args.seeds)
-    ]
-    jobs.sort(key=lambda job: -job[3])  # longest first, for a balanced pool
+    todo = sorted(jobs(args), key=lambda job: (job.algorithm != "dqn", job.stage_checks != "evaluation"))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     start = time.perf_counter()
-    if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            runs = []
-            for run in pool.imap_unordered(_run, jobs):
-                runs.append(run)
-                print(f"done {run.layout} {run.method} seed {run.seed} in {run.seconds:.0f}s", flush=True)
-    else:
-        runs = [_run(job) for job in jobs]
+    runs: list[RunResult] = []
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
+        for run in pool.imap_unordered(_run, [(job, args) for job in todo]):
+            runs.append(run)
+            print(f"done {run.layout} {run.method} {run.stage_checks} seed {run.seed} in {run.seconds:.0f}s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     report = summarise(runs, args)
-    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(
-        sys.argv[1:] if argv is None else argv
-    )
+    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(sys.argv[1:] if argv is None else argv)
     report += f"\nReproduce: `{command.strip()}` (wall time here {time.perf_counter() - start:.0f} s).\n"
-    (args.out / "value_propagation.md").write_text(report)
+    _write_atomically(args.out / "value_propagation.md", report)
     plot(runs, args, args.out / "value_propagation.png")
-    (args.out / "value_propagation.json").write_text(
-        json.dumps(
-            {
-                "args": {k: str(v) for k, v in vars(args).items()},
-                "runs": [dataclasses.asdict(r) for r in runs],
-            }
-        )
-    )
+    data = {"args": {k: str(v) for k, v in vars(args).items()}, "runs": [dataclasses.asdict(r) for r in runs]}
+    _write_atomically(args.out / "value_propagation.json", json.dumps(data))
+    _write_atomically(args.out / "value_propagation_summary.json", json.dumps(summary_entries(runs), indent=1) + "\n")
     print(report)
     return runs
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
