@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -11,7 +12,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 import dgql_envs
 from dgql_envs import EnvMaker
 from dgql_envs.wrappers import SuccessFromReturn
-from dgql_sb3 import CurriculumCallback, QErrorCallback, SuccessEvalCallback, q_error, q_values
+from dgql_sb3 import CurriculumCallback, QErrorCallback, QLearning, SuccessEvalCallback, q_error, q_values
 
 FAST_DQN = dict(
     learning_rate=1e-3, learning_starts=50, batch_size=32, train_freq=1, target_update_interval=1, tau=0.05,
@@ -129,8 +130,6 @@ def test_success_eval_callback_reads_is_success(line_demos):
 
 
 def test_eval_every_episode_as_in_algorithm_1(line_demos):
-    from stable_baselines3.common.callbacks import BaseCallback
-
     class EpisodeEnds(BaseCallback):
         def __init__(self):
             super().__init__()
@@ -151,3 +150,89 @@ def test_eval_every_episode_as_in_algorithm_1(line_demos):
     assert above_zero == ends.times[: len(above_zero)], "one evaluation at the end of every episode"
     with pytest.raises(ValueError, match="eval_every_episodes"):
         CurriculumCallback(eval_every_episodes=0)
+
+
+class _EpisodeEnds(BaseCallback):
+    """Timesteps at which env 0's episodes end."""
+
+    def __init__(self):
+        super().__init__()
+        self.times = []
+
+    def _on_step(self):
+        if self.locals["dones"][0]:
+            self.times.append(self.num_timesteps)
+        return True
+
+
+def test_training_episode_checks_step_the_stage_on_a_real_run(line_demos, tmp_path):
+    env = _line6(line_demos, replay_noise=0.1)
+    model = QLearning("TabularPolicy", env, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    ends = _EpisodeEnds()
+    callback = CurriculumCallback(threshold=0.8, stage_check="training", window=5)
+    model.learn(3000, callback=[ends, callback])
+    assert callback.eval_env is None and callback.eval_steps == 0, "no evaluation episodes in this mode"
+    stages = [record.stage for record in callback.history]
+    assert stages[-1] == 0 == env.get_wrapper_attr("curriculum_stage") == model.dgql_curriculum_stage
+    assert np.all(np.diff(stages) <= 0) and np.all(np.diff(stages) >= -1)
+    changes = [after for before, after in zip(callback.history, callback.history[1:]) if after.stage < before.stage]
+    assert len(changes) >= 4
+    for record in changes:
+        assert record.success >= 0.8 and record.evaluated_stage == record.stage + 1
+    # Each decision needs `window` episodes that *started* at the stage: the episode reset in the step of
+    # a change began at the old stage, so at least window + 1 episode ends lie between two changes.
+    change_times = [callback.history[0].timesteps] + [r.timesteps for r in changes]
+    for previous, current in zip(change_times[1:], change_times[2:]):
+        between = [t for t in ends.times if previous < t <= current]
+        assert len(between) >= 6, f"{len(between)} episode ends between changes at {previous} and {current}"
+    assert all(record.timesteps in ends.times for record in callback.history), "checks happen at episode ends only"
+    log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"curriculum/stage", "curriculum/success", "curriculum/replay_steps", "curriculum/eval_steps"} <= set(log)
+
+
+def test_training_episode_checks_resume_with_the_windows_stage(line_demos, tmp_path):
+    env = _line6(line_demos, replay_noise=0.1)
+    model = QLearning("TabularPolicy", env, seed=1)
+    callback = CurriculumCallback(threshold=0.8, stage_check="training", window=4)
+    for _ in range(100):  # stop learning with the curriculum between its ends and the window part full
+        model.learn(5, callback=callback, reset_num_timesteps=False)
+        reached, window = callback.stage, list(model.dgql_curriculum_window)
+        if 0 < reached < 5 and 0 < len(window) < 4:
+            break
+    assert 0 < reached < 5 and 0 < len(window) < 4, (reached, window)
+    model.save(tmp_path / "q.zip")
+    fresh_env = _line6(line_demos)
+    loaded = QLearning.load(tmp_path / "q.zip", env=fresh_env)
+    assert loaded.dgql_curriculum_stage == reached and loaded.dgql_curriculum_window == window
+    resumed = CurriculumCallback(threshold=1.0, stage_check="training", window=4)
+    loaded.learn(1, callback=resumed, reset_num_timesteps=False)
+    assert fresh_env.get_wrapper_attr("curriculum_stage") == reached == resumed.stage
+    assert list(resumed._outcomes) == window  # the partly filled window goes on
+
+
+def test_training_episode_checks_need_is_success_and_valid_arguments():
+    from tests.test_envs import _frozen_lake_demos
+
+    env = dgql_envs.make_replay_env("FrozenLake-v1", _frozen_lake_demos(), is_slippery=False)
+    model = QLearning("TabularPolicy", env, seed=0, exploration_initial_eps=1.0, exploration_final_eps=1.0)
+    with pytest.raises(KeyError, match="is_success"):
+        model.learn(200, callback=CurriculumCallback(stage_check="training", window=1))
+    with pytest.raises(ValueError, match="stage_check"):
+        CurriculumCallback(stage_check="greedy")
+    with pytest.raises(ValueError, match="window"):
+        CurriculumCallback(stage_check="training", window=0)
+
+
+def test_success_eval_callback_calls_its_child_after_every_evaluation(line_demos):
+    class StopWhenSolved(BaseCallback):
+        def _on_step(self):
+            return self.parent.last_success < 1.0
+
+    model = QLearning("TabularPolicy", _line6(line_demos), seed=0)
+    callback = SuccessEvalCallback(
+        gym.make("DGQL/LineGrid-v0", length=6, max_episode_steps=12), eval_freq=50, n_eval_episodes=1,
+        callback_after_eval=StopWhenSolved(),
+    )
+    model.learn(20_000, callback=[callback, CurriculumCallback(stage_check="training", window=3)])
+    assert callback.history[-1][1] == 1.0 == callback.last_success and model.num_timesteps < 20_000

@@ -1,4 +1,4 @@
-"""The value-propagation study script, run as a user runs it, in its quick mode."""
+"""The value-propagation study script, run as a user runs it, in its quick mode; its tables and summary."""
 
 import json
 import subprocess
@@ -6,44 +6,116 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from dgql_sb3.experiments.value_propagation import RunResult, parse_args, steps_to_solve, summarise
+from dgql_sb3.experiments.value_propagation import (
+    RunResult,
+    hyperparameters,
+    jobs,
+    parse_args,
+    steps_to_solve,
+    summarise,
+    summary_entries,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
+SUMMARY_KEYS = {
+    "layout": str, "method": str, "stage_checks": str, "solved_seeds": int, "seeds": int,
+    "median_env_steps": float, "median_replay_steps": float, "median_eval_steps": float,
+}  # fmt: skip
 
 
-def test_quick_study_writes_table_plot_and_data(tmp_path):
+def _check_summary_schema(entries):
+    assert isinstance(entries, list) and entries
+    for entry in entries:
+        assert set(entry) == set(SUMMARY_KEYS), sorted(entry)
+        for key, kind in SUMMARY_KEYS.items():
+            assert isinstance(entry[key], kind), (key, entry[key])
+        assert entry["method"] in ("Q-learning", "DGQL+Q-learning", "DQN", "DGQL+DQN")
+        assert entry["stage_checks"] == "none" if "DGQL" not in entry["method"] else entry["stage_checks"] in (
+            "evaluation", "training")  # fmt: skip
+        assert 0 <= entry["solved_seeds"] <= entry["seeds"]
+        assert entry["median_env_steps"] >= entry["median_replay_steps"] >= 0
+    keys = [(e["layout"], e["method"], e["stage_checks"]) for e in entries]
+    assert len(keys) == len(set(keys)), "one entry per layout x method x stage check"
+
+
+def test_quick_study_writes_table_plot_data_and_summary(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "dgql_sb3.experiments.value_propagation", "--quick", "--workers", "1",
          "--out", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     report = (tmp_path / "value_propagation.md").read_text()
-    assert "| DGQL/RoomsGrid-v0 | DGQL+DQN |" in report and "of which replay" in report
+    for row in ("| DGQL/RoomsGrid-v0 | DGQL+Q-learning | training |", "| DGQL/RoomsGrid-v0 | DQN | none |"):
+        assert row in report
     assert (tmp_path / "value_propagation.png").stat().st_size > 10_000
     data = json.loads((tmp_path / "value_propagation.json").read_text())
-    methods = sorted((run["method"], run["seed"]) for run in data["runs"])
-    assert methods == [("dgql", 0), ("dgql", 1), ("dqn", 0), ("dqn", 1)]
+    runs = sorted((run["algorithm"], run["stage_checks"], run["seed"]) for run in data["runs"])
+    assert runs == sorted((a, c, s) for a in ("qlearning", "dqn") for c in ("none", "evaluation", "training")
+                          for s in (0, 1))  # fmt: skip
     for run in data["runs"]:
         assert len(run["q_error"]) == len(run["timesteps"]) == len(run["replay_steps"]) > 0
-        if run["method"] == "dqn":
+        if run["stage_checks"] != "evaluation":
+            assert set(run["eval_steps"]) == {0}, "only evaluation checks run extra episodes"
+        if run["stage_checks"] == "none":
             assert set(run["replay_steps"]) == {0}
+    summary = json.loads((tmp_path / "value_propagation_summary.json").read_text())
+    _check_summary_schema(summary)
+    assert len(summary) == 6
 
 
-def _run(method, seed, success, replay):
+def test_shipped_summary_follows_the_schema():
+    _check_summary_schema(json.loads((ROOT / "docs" / "value_propagation_summary.json").read_text()))
+
+
+def _run(algorithm, checks, seed, success, replay, evals=None):
     timesteps = [100 * (i + 1) for i in range(len(success))]
-    return RunResult("L", method, seed, timesteps, replay, [0] * len(success), [0.5] * len(success), success,
-                     [0] * len(success))
+    zeros = [0] * len(success)
+    return RunResult("L", algorithm, checks, seed, timesteps, replay, evals or zeros, [0.5] * len(success), success,
+                     zeros)  # fmt: skip
 
 
-def test_steps_to_solve_counts_replay_and_the_table_marks_budget_bounds():
-    run = _run("dgql", 0, [0.0, 0.5, 0.9, 1.0], [10, 30, 60, 90])
-    assert steps_to_solve(run) == (300, 60, 0)
-    args = parse_args(["--layouts", "L", "--seeds", "1", "--dqn-budget", "400"])
-    never = _run("dqn", 0, [0.0, 0.0, 0.0, 0.0], [0, 0, 0, 0])
+def test_steps_to_solve_counts_every_env_step_and_the_table_marks_budget_bounds():
+    run = _run("qlearning", "evaluation", 0, [0.0, 0.5, 0.9, 1.0], [10, 30, 60, 90], [50, 100, 150, 200])
+    assert steps_to_solve(run) == (300, 60, 150)
+    args = parse_args(["--layouts", "L", "--seeds", "1", "--qlearning-budget", "4000"])
+    never = _run("qlearning", "none", 0, [0.0] * 40, [0] * 40)
     table = summarise([run, never], args)
-    assert "| L | DGQL+DQN | 1/1 | 360 [360, 360] | 60 |" in table
-    assert "| L | DQN | 0/1 | >= 400 (budget) |" in table
-    assert ">= 1.1x" in table  # 400 / 360, a lower bound
+    assert "| L | DGQL+Q-learning | evaluation | 1/1 | 510 [510, 510] | 360 | 60 | 150 | >= 7.8x |" in table
+    assert "| L | Q-learning | none | 0/1 | >= 4,000 (budget) | 4,000 | 0 | 0 |  |" in table
+    (dgql, baseline) = sorted(summary_entries([run, never]), key=lambda e: e["method"])
+    assert dgql == {"layout": "L", "method": "DGQL+Q-learning", "stage_checks": "evaluation", "solved_seeds": 1,
+                    "seeds": 1, "median_env_steps": 360.0, "median_replay_steps": 60.0,
+                    "median_eval_steps": 150.0}  # fmt: skip
+    assert baseline["median_env_steps"] == 4000.0 and baseline["solved_seeds"] == 0
     assert np.isclose(run.env_steps[-1], 490)
+
+
+def test_jobs_run_dqn_on_the_long_line_only_with_full():
+    default = {(j.algorithm, j.layout) for j in jobs(parse_args([]))}
+    assert ("qlearning", "DGQL/LineGrid-v0:length=40") in default
+    assert ("dqn", "DGQL/LineGrid-v0:length=40") not in default
+    assert ("dqn", "DGQL/LineGrid-v0:length=40") in {(j.algorithm, j.layout) for j in jobs(parse_args(["--full"]))}
+    assert len(jobs(parse_args([]))) == (4 + 3) * 3 * 5
+
+
+def test_hyperparameters_come_from_the_yamls():
+    dgql = hyperparameters("qlearning", "DGQL/MazeGrid-v0", dgql=True)
+    assert dgql.policy == "TabularPolicy" and dgql.env_kwargs == {"replay_noise": 0.1}
+    assert dgql.curriculum_kwargs is not None and dgql.curriculum_kwargs["threshold"] == 0.8
+    dqn = hyperparameters("dqn", "DGQL/MazeGrid-v0", dgql=False)
+    assert dqn.curriculum_kwargs is None and dqn.algorithm_kwargs["policy_kwargs"] == {"net_arch": [64, 64]}
+    assert dqn.exploration_steps == pytest.approx(10_000, rel=0.01)
+    with pytest.raises(KeyError, match="no entry"):
+        hyperparameters("dqn", "DGQL/Nowhere-v0", dgql=False)
+
+
+def test_every_flag_has_help(capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--help"])
+    text = capsys.readouterr().out
+    for flag in ("--qlearning-budget", "--full", "--min-steps", "--exploration-steps", "--workers", "--out"):
+        assert flag in text
+    assert text.count("(default:") >= 7

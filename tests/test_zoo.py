@@ -35,6 +35,8 @@ def _train(tmp_path: Path, *args: str, extra_path: str = "") -> subprocess.Compl
         ("cql_dqn", "DGQL/LineGrid-v0"),
         ("cql_qtopt", "Pendulum-v1"),
         ("awac", "DGQL/LineGrid-v0"),
+        ("qlearning", "DGQL/MazeGrid-v0"),
+        ("qlearning", "DGQL/LineGridReplay-v0"),
     ],
 )
 def test_trains_each_algorithm_from_its_yaml(tmp_path: Path, algo: str, env_id: str) -> None:

@@ -345,9 +345,9 @@ def _ratio_cell(baseline: GroupCost, dgql: GroupCost) -> str:
 def cost_table(runs: list[RunResult], args: Args) -> list[str]:
     """The markdown table of env steps to solve, one row per layout x method x stage check."""
     lines = [
-        "| layout | method | stage checks | solved | all env steps | of which replay | of which stage evals "
-        "| baseline / DGQL |",
-        "|---|---|---|---|---|---|---|---|",
+        "| layout | method | stage checks | solved | all env steps | policy + replay | of which replay "
+        "| stage evals | baseline / DGQL |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     groups = _groups(runs)
     for (layout, algorithm, checks), group in groups.items():
@@ -356,7 +356,7 @@ def cost_table(runs: list[RunResult], args: Args) -> list[str]:
         ratio = _ratio_cell(baseline, cost) if checks != "none" and baseline else ""
         lines.append(
             f"| {layout} | {group[0].method} | {checks} | {cost.solved}/{cost.seeds} | {_steps_cell(cost)} "
-            f"| {cost.replay:,.0f} | {cost.evals:,.0f} | {ratio} |"
+            f"| {cost.env_steps:,.0f} | {cost.replay:,.0f} | {cost.evals:,.0f} | {ratio} |"
         )
     return lines
 
@@ -393,7 +393,8 @@ def summarise(runs: list[RunResult], args: Args) -> str:
         "its stage; 0 with training-episode checks), up to the first measurement with success >= 0.8 from "
         "the true start. Stage checks: *evaluation* = 10 greedy episodes after every training episode "
         "(Algorithm 1); *training* = the last 10 training episodes that started at the stage, exploration "
-        "included. *Baseline / DGQL* divides the baseline's all-env-steps by DGQL's.",
+        "included. *Policy + replay* leaves the stage evaluations out (medians of each column over seeds). "
+        "*Baseline / DGQL* divides the baseline's all env steps by DGQL's.",
         "",
         "## Env steps to reach success >= 0.8 from the true start (median [min, max] over seeds)",
         "",
@@ -498,7 +499,7 @@ def _field_help() -> dict[str, str]:
     body = ast.parse(inspect.getsource(Args)).body[0].body  # type: ignore[attr-defined]
     helps = {}
     for node, following in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(following, ast.Expr):
             helps[node.target.id] = " ".join(str(following.value.value).split())  # type: ignore[attr-defined]
     return helps
 
@@ -541,7 +542,7 @@ def main(argv: Sequence[str] | None = None) -> list[RunResult]:
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
         for run in pool.imap_unordered(_run, [(job, args) for job in todo]):
             runs.append(run)
-            print(f"done {run.layout} {run.method} {run.stage_checks} seed {run.seed} in {run.seconds:.0f}s", flush=True)
+            print(f"done {run.layout} {run.method} {run.stage_checks} {run.seed} in {run.seconds:.0f}s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     report = summarise(runs, args)
     command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(sys.argv[1:] if argv is None else argv)

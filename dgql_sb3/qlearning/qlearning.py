@@ -159,10 +159,13 @@ class QLearning(BaseAlgorithm):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Greedy actions (``deterministic=True``) or epsilon-greedy ones at the current ``exploration_rate``."""
-        if deterministic:
-            return self.policy.predict(observation, state, episode_start, deterministic)
         states = np.asarray(observation, dtype=np.int64)
-        actions = self._explore(states.reshape(-1))
+        flat = states.reshape(-1)
+        n_states = self.q_table.shape[0]
+        if flat.size and (flat.min() < 0 or flat.max() >= n_states):
+            raise ValueError(f"observations must be state indices in [0, {n_states - 1}], got {observation!r}")
+        # Greedy: the policy's rule (lowest index among ties), read from the table without torch.
+        actions = self.q_table[flat].argmax(axis=1) if deterministic else self._explore(flat)
         return (actions if states.ndim else actions[0]), state
 
     def _update(
