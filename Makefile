@@ -20,7 +20,8 @@ lint:
 	$(PY) -m ruff check dgql_envs dgql_sb3 tests benchmarks
 	$(PY) -m mypy
 
-## the main job: DGQL vs DQN on every gridworld, 5 seeds; writes docs/value_propagation.{md,png,json}
+## the main job: DGQL vs Q-learning and vs DQN on the gridworlds, both stage checks, 5 seeds;
+## writes docs/value_propagation.{md,png,json} and docs/value_propagation_summary.json (`--full` for DQN on every layout)
 study: setup
 	$(PY) -m dgql_sb3.experiments.value_propagation
 

@@ -6,9 +6,10 @@ import pytest
 
 import dgql_envs.replay
 import dgql_envs.wrappers
+import dgql_sb3.qlearning.qlearning
 
 
-@pytest.mark.parametrize("module", [dgql_envs.replay, dgql_envs.wrappers])
+@pytest.mark.parametrize("module", [dgql_envs.replay, dgql_envs.wrappers, dgql_sb3.qlearning.qlearning])
 def test_docstring_examples(module):
     result = doctest.testmod(module, raise_on_error=False)
     assert result.attempted > 0 and result.failed == 0

@@ -407,7 +407,8 @@ def summarise(runs: list[RunResult], args: Args) -> str:
         "",
         *q_error_table(runs, args),
         "",
-        f"Training time, all runs: {sum(r.seconds for r in runs) / 60:.1f} CPU-minutes.",
+        f"Run time summed over runs: {sum(r.seconds for r in runs) / 60:.1f} minutes (each run's wall clock, "
+        "longer than its CPU time when the machine is shared).",
     ]
     return "\n".join(lines) + "\n"
 
