@@ -199,6 +199,11 @@ class CurriculumCallback(BaseCallback):
     def _store_window(self) -> None:
         setattr(self.model, WINDOW_ATTRIBUTE, list(self._outcomes))
 
+    @property
+    def window_outcomes(self) -> list[bool]:
+        """Training mode: the outcomes in the window (training episodes at the current stage), oldest first."""
+        return list(self._outcomes)
+
     def replay_steps(self) -> int:
         """Env steps replayed so far in all training envs."""
         assert self.training_env is not None

@@ -208,7 +208,7 @@ def test_training_episode_checks_resume_with_the_windows_stage(line_demos, tmp_p
     resumed = CurriculumCallback(threshold=1.0, stage_check="training", window=4)
     loaded.learn(1, callback=resumed, reset_num_timesteps=False)
     assert fresh_env.get_wrapper_attr("curriculum_stage") == reached == resumed.stage
-    assert list(resumed._outcomes) == window  # the partly filled window goes on
+    assert resumed.window_outcomes[: len(window)] == window  # the partly filled window goes on
 
 
 def test_training_episode_checks_need_is_success_and_valid_arguments():

@@ -64,6 +64,15 @@ def test_quick_study_writes_table_plot_data_and_summary(tmp_path):
     summary = json.loads((tmp_path / "value_propagation_summary.json").read_text())
     _check_summary_schema(summary)
     assert len(summary) == 6
+    rebuilt = tmp_path / "rebuilt"
+    result = subprocess.run(
+        [sys.executable, "-m", "dgql_sb3.experiments.value_propagation", "--from-json",
+         str(tmp_path / "value_propagation.json"), "--out", str(rebuilt)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (rebuilt / "value_propagation.md").read_text().split("\nReb")[0] == report.split("\nReproduce")[0]
+    assert json.loads((rebuilt / "value_propagation_summary.json").read_text()) == summary
 
 
 def test_shipped_summary_follows_the_schema():
@@ -83,8 +92,12 @@ def test_steps_to_solve_counts_every_env_step_and_the_table_marks_budget_bounds(
     args = parse_args(["--layouts", "L", "--seeds", "1", "--qlearning-budget", "4000"])
     never = _run("qlearning", "none", 0, [0.0] * 40, [0] * 40)
     table = summarise([run, never], args)
-    assert "| L | DGQL+Q-learning | evaluation | 1/1 | 510 [510, 510] | 360 | 60 | 150 | >= 7.8x |" in table
-    assert "| L | Q-learning | none | 0/1 | >= 4,000 (budget) | 4,000 | 0 | 0 |  |" in table
+    # solved at 300 policy steps, but held for three measurements never (0.9, 1.0, then the run ends)
+    row = "| L | DGQL+Q-learning | evaluation | 1/1 | 510 [510, 510] | 360 | 60 | 150 | >= 7.8x | 690 (0/1) |"
+    assert row + " n/a (DGQL unsolved) |" in table
+    assert "| L | Q-learning | none | 0/1 | >= 4,000 (budget) | 4,000 | 0 | 0 |  | 4,000 (0/1) |  |" in table
+    flicker = _run("qlearning", "training", 0, [1.0, 0.0, 1.0, 1.0, 1.0], [0] * 5)
+    assert steps_to_solve(flicker) == (100, 0, 0) and steps_to_solve(flicker, held=3) == (300, 0, 0)
     (dgql, baseline) = sorted(summary_entries([run, never]), key=lambda e: e["method"])
     assert dgql == {"layout": "L", "method": "DGQL+Q-learning", "stage_checks": "evaluation", "solved_seeds": 1,
                     "seeds": 1, "median_env_steps": 360.0, "median_replay_steps": 60.0,

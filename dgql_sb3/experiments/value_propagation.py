@@ -81,6 +81,9 @@ class Args:
     """folder for the table, plot and JSON files"""
     quick: bool = False
     """a smoke run: the first layout, 2 seeds, tiny budgets (for tests)"""
+    from_json: str = ""
+    """train nothing: rebuild the tables, plot and summary under --out from the runs in this
+    value_propagation.json (written by an earlier run of the study)"""
 
 
 @dataclass(frozen=True)
@@ -273,11 +276,15 @@ def jobs(args: Args) -> list[Job]:
 # -- tables -------------------------------------------------------------------------------------------------
 
 
-def steps_to_solve(run: RunResult) -> tuple[int, int, int] | None:
-    """(policy steps, replay steps, stage-evaluation steps) at the first measurement with success >= 0.8."""
-    for t, r, e, s in zip(run.timesteps, run.replay_steps, run.eval_steps, run.success):
-        if s >= SOLVED:
-            return t, r, e
+def steps_to_solve(run: RunResult, held: int = 1) -> tuple[int, int, int] | None:
+    """(policy steps, replay steps, stage-evaluation steps) at the first measurement with success >= 0.8.
+
+    With ``held > 1``: the first of ``held`` measurements in a row with success >= 0.8 (a transient
+    success does not count).
+    """
+    for i in range(len(run.success) - held + 1):
+        if min(run.success[i : i + held]) >= SOLVED:
+            return run.timesteps[i], run.replay_steps[i], run.eval_steps[i]
     return None
 
 
@@ -300,6 +307,9 @@ class GroupCost:
     low: float
     high: float
     """min and max of the total over the solved seeds (nan where none solved)"""
+    held_total: float
+    """the total to the first of three measurements in a row with success >= 0.8"""
+    held_solved: int
 
     @property
     def is_bound(self) -> bool:
@@ -317,7 +327,12 @@ def group_cost(group: list[RunResult]) -> GroupCost:
     solved_totals = table[table[:, 4] == 1, 0]
     low, high = (solved_totals.min(), solved_totals.max()) if len(solved_totals) else (np.nan, np.nan)
     total, env_steps, replay, evals = np.median(table[:, :4], axis=0)
-    return GroupCost(int(table[:, 4].sum()), len(group), total, env_steps, replay, evals, low, high)
+    held = [steps_to_solve(run, held=3) for run in group]
+    held_totals = [sum(h) if h else run.total_steps[-1] for h, run in zip(held, group)]
+    return GroupCost(
+        int(table[:, 4].sum()), len(group), total, env_steps, replay, evals, low, high,
+        float(np.median(held_totals)), sum(h is not None for h in held),
+    )  # fmt: skip
 
 
 def _groups(runs: list[RunResult]) -> dict[tuple[str, str, str], list[RunResult]]:
@@ -336,27 +351,33 @@ def _steps_cell(cost: GroupCost) -> str:
     return cell + (f" ({unsolved} unsolved counted at their budget)" if unsolved else "")
 
 
-def _ratio_cell(baseline: GroupCost, dgql: GroupCost) -> str:
-    if dgql.is_bound:
+def _ratio_cell(baseline: GroupCost, dgql: GroupCost, held: bool = False) -> str:
+    def bound(cost: GroupCost) -> bool:
+        return cost.seeds - (cost.held_solved if held else cost.solved) > cost.seeds / 2
+
+    if bound(dgql):
         return "n/a (DGQL unsolved)"
-    return f"{'>= ' if baseline.is_bound else ''}{baseline.total / dgql.total:.1f}x"
+    ratio = baseline.held_total / dgql.held_total if held else baseline.total / dgql.total
+    return f"{'>= ' if bound(baseline) else ''}{ratio:.1f}x"
 
 
 def cost_table(runs: list[RunResult], args: Args) -> list[str]:
     """The markdown table of env steps to solve, one row per layout x method x stage check."""
     lines = [
         "| layout | method | stage checks | solved | all env steps | policy + replay | of which replay "
-        "| stage evals | baseline / DGQL |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| stage evals | baseline / DGQL | all env steps, held | baseline / DGQL, held |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups = _groups(runs)
     for (layout, algorithm, checks), group in groups.items():
         cost = group_cost(group)
         baseline = group_cost(groups[(layout, algorithm, "none")]) if (layout, algorithm, "none") in groups else None
         ratio = _ratio_cell(baseline, cost) if checks != "none" and baseline else ""
+        held_ratio = _ratio_cell(baseline, cost, held=True) if checks != "none" and baseline else ""
         lines.append(
             f"| {layout} | {group[0].method} | {checks} | {cost.solved}/{cost.seeds} | {_steps_cell(cost)} "
-            f"| {cost.env_steps:,.0f} | {cost.replay:,.0f} | {cost.evals:,.0f} | {ratio} |"
+            f"| {cost.env_steps:,.0f} | {cost.replay:,.0f} | {cost.evals:,.0f} | {ratio} "
+            f"| {cost.held_total:,.0f} ({cost.held_solved}/{cost.seeds}) | {held_ratio} |"
         )
     return lines
 
@@ -394,7 +415,9 @@ def summarise(runs: list[RunResult], args: Args) -> str:
         "the true start. Stage checks: *evaluation* = 10 greedy episodes after every training episode "
         "(Algorithm 1); *training* = the last 10 training episodes that started at the stage, exploration "
         "included. *Policy + replay* leaves the stage evaluations out (medians of each column over seeds). "
-        "*Baseline / DGQL* divides the baseline's all env steps by DGQL's.",
+        "*Baseline / DGQL* divides the baseline's all env steps by DGQL's. *Held*: the same to the first of "
+        "three measurements in a row with success >= 0.8, so that a transient success does not count "
+        "(seeds that never held it count at their end; in brackets the seeds that held it).",
         "",
         "## Env steps to reach success >= 0.8 from the true start (median [min, max] over seeds)",
         "",
@@ -521,7 +544,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             choices = ALGORITHMS if f.name == "algorithms" else None
             parser.add_argument(flag, nargs="+", default=list(f.default), choices=choices, help=text)  # type: ignore[arg-type]
         else:
-            kind = {"int": int, "float": float, "Path": Path}[str(f.type)]
+            kind = {"int": int, "float": float, "Path": Path, "str": str}[str(f.type)]
             parser.add_argument(flag, type=kind, default=f.default, help=f"{text} (default: {f.default})")
     namespace = parser.parse_args(argv)
     args = Args(**{**vars(namespace), "layouts": tuple(namespace.layouts), "algorithms": tuple(namespace.algorithms)})
@@ -536,24 +559,40 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 def main(argv: Sequence[str] | None = None) -> list[RunResult]:
     """Run the study and write its files."""
     args = parse_args(argv)
+    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(sys.argv[1:] if argv is None else argv)
+    start = time.perf_counter()
+    if args.from_json:
+        saved = json.loads(Path(args.from_json).read_text())
+        runs = [RunResult(**run) for run in saved["runs"]]
+        args = dataclasses.replace(args, seeds=max(r.seed for r in runs) + 1, algorithms=tuple(
+            a for a in ALGORITHMS if any(r.algorithm == a for r in runs)))  # fmt: skip
+        for name in ("qlearning_budget", "dqn_budget", "min_steps", "measure_every"):
+            setattr(args, name, int(saved["args"][name]))
+        footer = f"\nRebuilt from the runs in `{args.from_json}` by `{command.strip()}`.\n"
+    else:
+        runs = train_all(args)
+        footer = f"\nReproduce: `{command.strip()}` (wall time here {time.perf_counter() - start:.0f} s).\n"
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = summarise(runs, args) + footer
+    _write_atomically(args.out / "value_propagation.md", report)
+    plot(runs, args, args.out / "value_propagation.png")
+    data = {"args": {k: str(v) for k, v in vars(args).items()}, "runs": [dataclasses.asdict(r) for r in runs]}
+    if not args.from_json:
+        _write_atomically(args.out / "value_propagation.json", json.dumps(data))
+    _write_atomically(args.out / "value_propagation_summary.json", json.dumps(summary_entries(runs), indent=1) + "\n")
+    print(report)
+    return runs
+
+
+def train_all(args: Args) -> list[RunResult]:
+    """Every run of :func:`jobs`, ``args.workers`` at a time, longest first."""
     todo = sorted(jobs(args), key=lambda job: (job.algorithm != "dqn", job.stage_checks != "evaluation"))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    start = time.perf_counter()
     runs: list[RunResult] = []
     with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
         for run in pool.imap_unordered(_run, [(job, args) for job in todo]):
             runs.append(run)
             print(f"done {run.layout} {run.method} {run.stage_checks} {run.seed} in {run.seconds:.0f}s", flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
-    report = summarise(runs, args)
-    command = "python -m dgql_sb3.experiments.value_propagation " + " ".join(sys.argv[1:] if argv is None else argv)
-    report += f"\nReproduce: `{command.strip()}` (wall time here {time.perf_counter() - start:.0f} s).\n"
-    _write_atomically(args.out / "value_propagation.md", report)
-    plot(runs, args, args.out / "value_propagation.png")
-    data = {"args": {k: str(v) for k, v in vars(args).items()}, "runs": [dataclasses.asdict(r) for r in runs]}
-    _write_atomically(args.out / "value_propagation.json", json.dumps(data))
-    _write_atomically(args.out / "value_propagation_summary.json", json.dumps(summary_entries(runs), indent=1) + "\n")
-    print(report)
     return runs
 
 
