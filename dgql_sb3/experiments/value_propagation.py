@@ -474,7 +474,7 @@ def plot(runs: list[RunResult], args: Args, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     panels = sorted({(r.layout, r.algorithm) for r in runs}, key=lambda p: (p[1] != "qlearning", p[0]))
-    fig, axes = plt.subplots(2, len(panels), figsize=(4 * len(panels), 7), squeeze=False)
+    fig, axes = plt.subplots(2, len(panels), figsize=(max(4 * len(panels), 8), 7), squeeze=False)
     colours = {"none": "tab:orange", "evaluation": "tab:blue", "training": "tab:green"}
     groups = _groups(runs)
     for col, (layout, algorithm) in enumerate(panels):
