@@ -28,5 +28,8 @@ def test_docstring_examples(name):
 
 
 def test_the_core_modules_have_examples():
-    for module in ("dgql_envs.replay", "dgql_envs.wrappers", "dgql_envs.shipped", "dgql_envs.guide"):
+    modules = (
+        "dgql_envs.replay", "dgql_envs.wrappers", "dgql_envs.shipped", "dgql_envs.guide", "dgql_sb3.qlearning.qlearning"
+    )  # fmt: skip
+    for module in modules:
         assert doctest.testmod(importlib.import_module(module)).attempted > 0, module
