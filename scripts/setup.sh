@@ -26,7 +26,7 @@ fi
 
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[robot,dev,minari]"
+.venv/bin/python -m pip install -q -e ".[robot,dev,minari,ray]"
 # robosuite requires opencv-python, which writes the same cv2/ folder as opencv-python-headless:
 # remove it, then reinstall the headless build over the gap (pip check will still name robosuite).
 if .venv/bin/python -m pip show -q opencv-python >/dev/null 2>&1; then

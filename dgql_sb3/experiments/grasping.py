@@ -1,0 +1,602 @@
+"""The grasping comparison (paper Figures 2a-d and 5): one resumable command of jobs.
+
+``python -m dgql_sb3.experiments.grasping --preset cpu`` trains every (method, condition, seed) of
+the comparison on BinGrasp as one job, each writing ``<out>/jobs/<method>__<condition>__seed<k>.json``
+when it ends. Rerunning the command skips finished jobs, so the suite can be completed over
+several sittings and a crash loses one job only. ``grasping.json``, ``grasping.md`` and
+``grasping.png`` are rebuilt from the job files at the end of every run (a partial suite gives a
+partial table); ``--report-only`` rebuilds them without running anything.
+
+Methods (hyperparameters read from ``hyperparams/<algo>.yml``, not copied):
+
+* ``dgql``: QT-Opt on the noisy-replay curriculum (``qtopt.yml``, ``...Replay-v0`` entry: K, noise,
+  start reuse and the ``CurriculumCallback``).
+* ``qtopt``: QT-Opt without demos (``qtopt.yml``, plain id).
+* ``bc``: behaviour cloning, offline only (``bc.yml``: ``n_timesteps * gradient_steps`` updates).
+* ``cql``: CQL-QT-Opt on demos plus online data (``cql_qtopt.yml``).
+* ``awac``: AWAC, offline pre-training then online fine-tuning (``awac.yml``).
+* ``guide``: the BC-guide curriculum (JSRL, paper A.2, ``DGQL/Guided-v0``): a BC clone (as ``bc``)
+  rolls out the first steps, QT-Opt (``qtopt.yml``, plain id) learns the rest, driven by the
+  ``CurriculumCallback`` and K of DGQL's entry.
+* ``sac``: SB3's SAC on DGQL's curriculum (``sac.yml``): does DGQL need QT-Opt?
+
+Conditions: ``demos100`` (Figure 2b; 2a is read from its DGQL jobs), ``demos1000`` (2d),
+``scenes100`` (2c: the baselines reset only to the 100 demo scenes, ``curriculum_stage=0`` of the
+replay id), and the guide at both demo sets (Figure 5; the paper's 200 and 2000 demos are not shipped).
+
+Budget and accounting: one env-step budget for every method, where env steps = policy steps +
+replayed (or guide) steps + curriculum-evaluation steps; each is recorded apart, with the offline
+gradient steps. Success is measured from the true start (the plain id, no replay) on a fixed set
+of held-out scenes (seeds from 1,000,000 on, checked disjoint from every shipped demo's seed);
+those evaluation steps are a measurement, recorded apart and not charged to the budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from tqdm import tqdm
+
+import dgql_envs
+from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
+from dgql_sb3.callbacks import CurriculumCallback
+from dgql_sb3.experiments.bingrasp_run import (
+    HELD_OUT_SEED_START,
+    build_callbacks,
+    true_start_success,
+    write_json_atomically,
+)
+from dgql_sb3.experiments.hyperparams import read_hyperparams
+
+METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
+CONDITIONS = ("demos100", "demos1000", "scenes100")
+#: Which methods run in which condition, in the issue's order (2b and 2a, 2d, 2c, then Figure 5).
+SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("demos100", ("dgql", "qtopt", "bc", "cql", "awac", "sac")),
+    ("demos1000", ("dgql", "bc", "cql", "awac")),
+    ("scenes100", ("qtopt", "cql", "awac")),
+    ("demos100", ("guide",)),
+    ("demos1000", ("guide",)),
+)
+DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz"}
+#: The keys every run of grasping.json has (the issue's schema); job files add accounting extras.
+RUN_KEYS = ("method", "condition", "demos", "seed", "env_steps", "policy_steps", "replay_steps", "eval_steps",
+            "final_success", "curve")  # fmt: skip
+RESULT_VERSION = 1
+_NOT_MODEL_KWARGS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "demos")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Everything that sizes a suite; stored in every job file, so jobs of another preset are refused."""
+
+    name: str
+    plain_id: str
+    replay_id: str
+    budget: int  # env steps (policy + replay + curriculum evaluation) per job
+    true_start_every: int  # env steps between true-start evaluations
+    true_start_episodes: int  # held-out scenes per evaluation (the same scenes every time)
+    device: str = "cpu"
+    demo_limit: int | None = None  # use only the first this many demos of each set (tests)
+    net_arch: tuple[int, ...] | None = None  # replaces every entry's net_arch (tests)
+    batch_size: int | None = None
+    learning_starts: int | None = None
+    buffer_size: int | None = None
+    offline_steps: int | None = None  # AWAC's offline steps and BC's gradient steps
+    curriculum_eval_freq: int | None = None
+    curriculum_eval_episodes: int | None = None
+
+
+PRESETS = {
+    # State observations, sized for ~8 CPU-hours with 3 seeds on the 2-core machine (docs/grasping/README.md).
+    "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=60_000,
+                  true_start_every=5_000, true_start_episodes=20),
+    # Images and CNN heads, the paper's scale, for a GPU or a cluster.
+    "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
+                    true_start_every=20_000, true_start_episodes=50, device="cuda"),
+    # Tiny budgets and nets: the suite end to end in a test.
+    "quick": Preset("quick", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400,
+                    true_start_every=200, true_start_episodes=1, demo_limit=4, net_arch=(8,), batch_size=16,
+                    learning_starts=40, buffer_size=2_000, offline_steps=10, curriculum_eval_freq=10,
+                    curriculum_eval_episodes=1),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Job:
+    method: str
+    condition: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.method}__{self.condition}__seed{self.seed}"
+
+
+@dataclass
+class Args:
+    preset: str = "cpu"
+    quick: bool = False
+    seeds: int = 3
+    methods: tuple[str, ...] = METHODS
+    conditions: tuple[str, ...] = CONDITIONS
+    budget: int | None = None
+    workers: int = 1
+    ray_address: str | None = None
+    out: Path | None = None
+    progress: bool = True
+    report_only: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    defaults = Args()
+    parser.add_argument(
+        "--preset",
+        choices=("cpu", "paper"),
+        default=defaults.preset,
+        help="cpu: state ids, MLP heads, ~8 CPU-hours for 3 seeds; paper: image ids, CNN heads",
+    )
+    parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
+    parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
+    parser.add_argument(
+        "--methods", nargs="+", choices=METHODS, default=list(defaults.methods), help="run only these methods"
+    )
+    parser.add_argument(
+        "--conditions",
+        nargs="+",
+        choices=CONDITIONS,
+        default=list(defaults.conditions),
+        help="run only these conditions",
+    )
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        help="env steps per job instead of the preset's (a new budget needs a new --out)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=defaults.workers,
+        help="local worker processes (one torch thread each); with --ray-address local: Ray CPUs",
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="run the jobs as Ray tasks: a cluster address, 'auto', or 'local' (a local Ray "
+        "with --workers CPUs); one CPU (paper preset: one GPU) per job",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default docs/grasping, docs/grasping/paper for --preset paper)",
+    )
+    parser.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=defaults.progress,
+        help="progress bars per job and overall",
+    )
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rebuild grasping.json/.md/.png from the job files without running jobs",
+    )
+    parsed = vars(parser.parse_args(argv))
+    args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": tuple(parsed["conditions"])})
+    if args.quick and args.out is None:
+        parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
+    if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
+        parser.error("--seeds, --workers and --budget must be >= 1")
+    return args  # fmt: skip
+
+
+def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int) -> list[Job]:
+    """The jobs of a suite, in the order they run (every seed of a block before the next block)."""
+    methods, conditions = set(methods), set(conditions)
+    return [Job(method, condition, seed) for condition, block in SUITE if condition in conditions
+            for seed in range(seeds) for method in block if method in methods]  # fmt: skip
+
+
+def held_out_seeds(preset: Preset) -> list[int]:
+    """The true-start scenes; raises if any of them is a scene of a shipped demo."""
+    seeds = [HELD_OUT_SEED_START + i for i in range(preset.true_start_episodes)]
+    demo_seeds = {d.reset_seed for name in set(DEMO_FILES.values())
+                  for d in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}  # fmt: skip
+    shared = demo_seeds.intersection(seeds)
+    if shared:
+        raise ValueError(f"held-out scene seeds {sorted(shared)[:5]} are demo scenes; move HELD_OUT_SEED_START")
+    return seeds
+
+
+def demo_path(preset: Preset, condition: str, cache: Path) -> Path:
+    """The demo set of a condition; with ``demo_limit``, its first demos saved under ``cache``."""
+    shipped = Path(dgql_envs.shipped_demos(DEMO_FILES[condition]))
+    if preset.demo_limit is None:
+        return shipped
+    path = cache / f"first{preset.demo_limit}_{shipped.name}"
+    if not path.is_file():
+        demo_set = dgql_envs.load_demos(shipped)
+        dataclasses.replace(demo_set, demos=demo_set.demos[: preset.demo_limit]).save(path)
+    return path
+
+
+def hyperparams(preset: Preset, algo: str, env_id: str) -> dict[str, Any]:
+    """The YAML entry, with the preset's overrides (tests only) applied to the keys the entry has."""
+    entry = read_hyperparams(algo, env_id)
+    for key in ("batch_size", "learning_starts", "buffer_size", "offline_steps"):
+        if getattr(preset, key) is not None and key in entry:
+            entry[key] = getattr(preset, key)
+    if preset.net_arch is not None:
+        entry["policy_kwargs"] = {**entry.get("policy_kwargs", {}), "net_arch": list(preset.net_arch)}
+    for item in entry.get("callback", []):
+        for kwargs in item.values():
+            if preset.curriculum_eval_freq is not None:
+                kwargs["eval_freq"] = preset.curriculum_eval_freq
+            if preset.curriculum_eval_episodes is not None:
+                kwargs["n_eval_episodes"] = preset.curriculum_eval_episodes
+    return entry
+
+
+def preset_record(preset: Preset) -> dict[str, Any]:
+    """The preset as it reads back from a job file (JSON: tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
+
+
+def model_kwargs(entry: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in entry.items() if k not in _NOT_MODEL_KWARGS}
+
+
+class JobRecorder(BaseCallback):
+    """Charges env steps to the budget, evaluates from the true start on the held-out scenes, stops at the budget."""
+
+    def __init__(
+        self, budget: int, every: int, eval_env: gym.Env[Any, Any], seeds: list[int],
+        curriculum: CurriculumCallback | None, bar: tqdm[Any],
+    ) -> None:  # fmt: skip
+        super().__init__()
+        self.budget, self.every, self.eval_env, self.seeds = budget, every, eval_env, seeds
+        self.curriculum, self.bar = curriculum, bar
+        self.curve: list[list[float]] = []
+        self.true_start_steps = 0
+        self._next_eval = 0
+
+    def replay_steps(self) -> int:
+        assert self.training_env is not None
+        if not self.training_env.has_attr("total_replay_steps"):
+            return 0
+        return int(sum(self.training_env.get_attr("total_replay_steps")))
+
+    def eval_steps(self) -> int:
+        return 0 if self.curriculum is None else self.curriculum.eval_steps
+
+    def env_steps(self) -> int:
+        return self.num_timesteps + self.replay_steps() + self.eval_steps()
+
+    def evaluate(self) -> None:
+        success, steps = true_start_success(self.model, self.eval_env, self.seeds)  # type: ignore[arg-type]
+        self.true_start_steps += steps
+        self.curve.append([self.env_steps(), success])
+
+    def _on_training_start(self) -> None:
+        self.evaluate()
+        self._next_eval = self.every
+
+    def _on_step(self) -> bool:
+        env_steps = self.env_steps()
+        self.bar.update(min(env_steps, self.budget) - self.bar.n)
+        if env_steps >= self._next_eval:
+            self.evaluate()
+            self._next_eval = (env_steps // self.every + 1) * self.every
+        return env_steps < self.budget
+
+
+def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None) -> dict[str, Any]:
+    """Train one (method, condition, seed), write its result file and return the result."""
+    th.set_num_threads(1)
+    start = time.perf_counter()
+    seeds = held_out_seeds(preset)
+    demos = demo_path(preset, job.condition, out / "jobs" / ".demos")
+    num_demos = len(dgql_envs.load_demos(demos).demos)
+    eval_env = gym.make(preset.plain_id)
+    bar = tqdm(total=preset.budget, desc=job.name, position=bar_position, leave=False,
+               disable=bar_position is None, unit="step")  # fmt: skip
+    offline_steps = 0
+    algo_cls: type[OffPolicyAlgorithm]
+    if job.method in ("bc", "guide"):
+        entry = hyperparams(preset, "bc", preset.plain_id)
+        bc = BC(entry["policy"], preset.plain_id, demos=demos, seed=job.seed, device=preset.device,
+                **{k: v for k, v in model_kwargs(entry).items() if k != "gradient_steps"})  # fmt: skip
+        offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
+        bc.pretrain(offline_steps)
+    if job.method == "bc":
+        # The clone learns from the demos only: nothing of the env budget is spent.
+        success, true_start_steps = true_start_success(bc, eval_env, seeds)  # type: ignore[arg-type]
+        curve, env_steps, policy_steps, replay_steps, eval_steps = [[0, success]], 0, 0, 0, 0
+        stage_curve: list[list[float]] = []
+    else:
+        if job.method == "guide":
+            guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
+            bc.save(guide_path)
+            dgql_entry = hyperparams(preset, "qtopt", preset.replay_id)
+            entry = {**hyperparams(preset, "qtopt", preset.plain_id), "callback": dgql_entry["callback"]}
+            lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
+            env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
+                                          "guide_horizon": math.ceil(float(np.mean(lengths)))}  # fmt: skip
+            if "num_stages" in dgql_entry.get("env_kwargs", {}):
+                env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
+            env_id, algo_cls = "DGQL/Guided-v0", QTOpt
+        elif job.method in ("dgql", "sac"):
+            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac", preset.replay_id)
+            env_id, env_kwargs = preset.replay_id, {**entry.get("env_kwargs", {}), "demos": str(demos)}
+            algo_cls = QTOpt if job.method == "dgql" else SAC
+        else:
+            algo = {"qtopt": "qtopt", "cql": "cql_qtopt", "awac": "awac"}[job.method]
+            entry = hyperparams(preset, algo, preset.plain_id)
+            if job.method != "qtopt":
+                entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id}
+            env_id, env_kwargs = preset.plain_id, {}
+            if job.condition == "scenes100":
+                env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0}
+            baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
+            algo_cls = baselines[job.method]
+        env = make_vec_env(env_id, n_envs=1, seed=job.seed, env_kwargs=env_kwargs)
+        kwargs = model_kwargs(entry)
+        if "demos" in entry:
+            kwargs["demos"] = entry["demos"]
+        model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)
+        offline_steps = offline_steps or int(entry.get("offline_steps", 0))
+        callbacks = build_callbacks(entry)
+        curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
+        curriculum = curricula[0] if curricula else None
+        recorder = JobRecorder(preset.budget, preset.true_start_every, eval_env, seeds, curriculum, bar)
+        # The budget caps policy steps too, so exploration schedules run over the budget.
+        model.learn(preset.budget, callback=CallbackList([*callbacks, recorder]))
+        if recorder.curve[-1][0] != recorder.env_steps():
+            recorder.evaluate()
+        curve, success, true_start_steps = recorder.curve, recorder.curve[-1][1], recorder.true_start_steps
+        policy_steps, replay_steps, eval_steps = model.num_timesteps, recorder.replay_steps(), recorder.eval_steps()
+        env_steps = policy_steps + replay_steps + eval_steps
+        stage_curve = [] if curriculum is None else [
+            [r.timesteps + r.replay_steps + r.eval_steps, r.evaluated_stage, r.success] for r in curriculum.history
+        ]  # fmt: skip
+        env.close()
+    bar.close()
+    result = {
+        "method": job.method, "condition": job.condition, "demos": 0 if job.method == "qtopt" else num_demos,
+        "seed": job.seed, "env_steps": env_steps, "policy_steps": policy_steps, "replay_steps": replay_steps,
+        "eval_steps": eval_steps, "final_success": success, "curve": curve,
+        "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
+        "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
+        "preset": preset_record(preset), "version": RESULT_VERSION,
+    }  # fmt: skip
+    write_json_atomically(out / "jobs" / f"{job.name}.json", result)
+    return result
+
+
+def load_job_result(path: Path, preset: Preset | None = None) -> dict[str, Any]:
+    """A job file, validated: the schema's keys with the right types, and (if given) the same preset."""
+    result = json.loads(path.read_text())
+    missing = [key for key in (*RUN_KEYS, "offline_gradient_steps", "preset") if key not in result]
+    if missing:
+        raise ValueError(f"{path}: not a grasping job file, it lacks {missing}")
+    if result["method"] not in METHODS or result["condition"] not in CONDITIONS:
+        raise ValueError(f"{path}: unknown method {result['method']!r} or condition {result['condition']!r}")
+    counts = ("env_steps", "policy_steps", "replay_steps", "eval_steps")
+    if any(not isinstance(result[key], int) or result[key] < 0 for key in counts):
+        raise ValueError(f"{path}: {counts} must be integers >= 0")
+    if result["env_steps"] != result["policy_steps"] + result["replay_steps"] + result["eval_steps"]:
+        raise ValueError(f"{path}: env_steps is not policy + replay + eval steps")
+    if not result["curve"] or any(len(point) != 2 or not 0 <= point[1] <= 1 for point in result["curve"]):
+        raise ValueError(f"{path}: curve must be a non-empty list of [env_steps, success in [0, 1]]")
+    if preset is not None and result["preset"] != preset_record(preset):
+        raise ValueError(
+            f"{path} was made with preset {result['preset']}, not {preset_record(preset)}; "
+            "use another --out for another preset or budget (or delete the file)"
+        )
+    return result  # type: ignore[no-any-return]
+
+
+def steps_to_success(curve: list[list[float]], level: float = 0.8) -> float | None:
+    """Env steps of the first true-start evaluation at or above ``level``, or ``None``.
+
+    >>> steps_to_success([[0, 0.0], [500, 0.85], [900, 1.0]])
+    500
+    """
+    return next((steps for steps, success in curve if success >= level), None)
+
+
+def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
+    """grasping.json, grasping.md and grasping.png from every job file under ``out/jobs``."""
+    runs = [load_job_result(path, preset) for path in sorted((out / "jobs").glob("*.json"))]
+    write_json_atomically(out / "grasping.json", {"preset": preset_record(preset), "runs": runs})
+    lines = [
+        f"# Grasping comparison (preset {preset.name}, budget {preset.budget:,} env steps per job)", "",
+        "True-start success on held-out scenes (seeds from 1,000,000) at the end of the budget, mean and std "
+        "over seeds; env steps = policy + replayed (or guide) + curriculum-evaluation steps; first env step "
+        "count with true-start success >= 0.8 (median over the seeds that reached it). Built from "
+        "`jobs/*.json` by `python -m dgql_sb3.experiments.grasping --report-only`.", "",
+        "| method | condition | demos | seeds | success (mean ± std) | env steps to >= 0.8 | env steps | "
+        "policy | replayed | curriculum eval | offline grad steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for condition, block in SUITE:
+        for method in block:
+            group = [r for r in runs if r["method"] == method and r["condition"] == condition]
+            if not group:
+                continue
+            finals = [r["final_success"] for r in group]
+            reached = [s for s in (steps_to_success(r["curve"]) for r in group) if s is not None]
+            to_target = "not reached" if not reached else f"{np.median(reached):,.0f} ({len(reached)}/{len(group)})"
+
+            def mean(key: str, rows: list[dict[str, Any]] = group) -> str:
+                return f"{np.mean([r[key] for r in rows]):,.0f}"
+
+            lines.append(
+                f"| {method} | {condition} | {group[0]['demos']} | {len(group)} | "
+                f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {to_target} | {mean('env_steps')} | "
+                f"{mean('policy_steps')} | {mean('replay_steps')} | {mean('eval_steps')} | "
+                f"{mean('offline_gradient_steps')} |"
+            )
+    (out / "grasping.md").write_text("\n".join(lines) + "\n")
+    if runs:
+        plot(out / "grasping.png", runs, preset)
+    return runs
+
+
+def _band(curves: list[list[list[float]]], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median, min and max over seeds of step-interpolated curves (each held at its last value)."""
+    values = []
+    for curve in curves:
+        steps, success = np.array(curve, dtype=float).T
+        index = np.clip(np.searchsorted(steps, grid, side="right") - 1, 0, len(steps) - 1)
+        values.append(success[index])
+    stacked = np.array(values)
+    return np.median(stacked, axis=0), stacked.min(axis=0), stacked.max(axis=0)
+
+
+def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels: list[tuple[str, str, tuple[str, ...]]] = [
+        ("2b: 100 demos", "demos100", ("dgql", "qtopt", "bc", "cql", "awac", "sac")),
+        ("2c: baselines from the 100 demo scenes", "scenes100", ("qtopt", "cql", "awac")),
+        ("2d: 1000 demos", "demos1000", ("dgql", "bc", "cql", "awac")),
+        ("5: BC guide (JSRL) vs DGQL and offline-online", "demos100", ("guide", "dgql", "cql", "awac")),
+        ("5: the same at 1000 demos", "demos1000", ("guide", "dgql", "cql", "awac")),
+    ]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    grid = np.linspace(0, preset.budget, 200)
+    colors = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    first = axes.flat[0]
+    dgql = [r for r in runs if r["method"] == "dgql" and r["condition"] == "demos100"]
+    if dgql:
+        median, low, high = _band([r["curve"] for r in dgql], grid)
+        first.plot(grid, median, color=colors["dgql"], label="true start")
+        first.fill_between(grid, low, high, color=colors["dgql"], alpha=0.2)
+        staged = [r["stage_curve"] for r in dgql if r["stage_curve"]]
+        if staged:
+            median, low, high = _band([[[s, ok] for s, _stage, ok in c] for c in staged], grid)
+            first.plot(grid, median, color="gray", label="at its current stage")
+            first.fill_between(grid, low, high, color="gray", alpha=0.2)
+    first.set(title="2a: DGQL, 100 demos")
+    for axis, (title, condition, methods) in zip(axes.flat[1:], panels, strict=False):
+        for method in methods:
+            group = [r for r in runs if r["method"] == method and r["condition"] == condition]
+            if not group:
+                continue
+            median, low, high = _band([r["curve"] for r in group], grid)
+            axis.plot(grid, median, color=colors[method], label=f"{method} ({len(group)} seeds)")
+            axis.fill_between(grid, low, high, color=colors[method], alpha=0.15)
+        axis.set(title=title)
+    for axis in axes.flat:
+        axis.set(xlabel="env steps (policy + replay + curriculum eval)", ylabel="success", ylim=(-0.05, 1.05))
+        if axis.get_legend_handles_labels()[0]:
+            axis.legend(fontsize=8)
+    fig.suptitle(f"BinGrasp, preset {preset.name}: median over seeds, band min to max")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _worker_init() -> None:
+    th.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress: bool,
+              on_done: Callable[[Job, BaseException | None], None]) -> None:  # fmt: skip
+    """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on."""
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
+        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None): job
+                   for i, job in enumerate(jobs)}  # fmt: skip
+        for future in as_completed(futures):
+            on_done(futures[future], future.exception())
+
+
+def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
+            on_done: Callable[[Job, BaseException | None], None]) -> None:  # fmt: skip
+    """The jobs as Ray tasks, one CPU (or, with ``device="cuda"``, one GPU) each."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("--ray-address needs Ray: pip install 'dgql[ray]' (or scripts/setup.sh)") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(num_cpus=workers) if address == "local" else ray.init(address=address)
+    gpus = 1 if preset.device == "cuda" else 0
+    task = ray.remote(num_cpus=1, num_gpus=gpus)(run_job)
+    pending = {task.remote(job, preset, out.resolve(), None): job for job in jobs}
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            job = pending.pop(ref)
+            try:
+                ray.get(ref)
+                on_done(job, None)
+            except ray.exceptions.RayError as error:
+                on_done(job, error)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    args = parse_args(argv)
+    preset = PRESETS["quick" if args.quick else args.preset]
+    if args.budget is not None:
+        preset = dataclasses.replace(preset, budget=args.budget)
+    out = args.out or Path("docs/grasping" if preset.name == "cpu" else "docs/grasping/paper")
+    held_out_seeds(preset)  # fail before any job if the held-out scenes were demo scenes
+    jobs = [] if args.report_only else suite_jobs(args.methods, args.conditions, args.seeds)
+    done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
+    for job in done:
+        load_job_result(out / "jobs" / f"{job.name}.json", preset)  # refuse another preset's files
+    todo = [job for job in jobs if job not in done]
+    print(f"{len(jobs)} jobs: {len(done)} finished (skipped), {len(todo)} to run; results in {out}")
+    failed: list[tuple[Job, BaseException]] = []
+    overall = tqdm(total=len(todo), desc="jobs", position=0, disable=not args.progress, unit="job")
+
+    def on_done(job: Job, error: BaseException | None) -> None:
+        overall.update(1)
+        if error is not None:
+            failed.append((job, error))
+            tqdm.write(f"{job.name} failed: {error!r}")
+
+    if todo and args.ray_address is not None:
+        run_ray(todo, preset, out, args.ray_address, args.workers, on_done)
+    elif todo:
+        run_local(todo, preset, out, args.workers, args.progress, on_done)
+    overall.close()
+    runs = write_report(out, preset)
+    print(f"wrote {out / 'grasping.md'} ({len(runs)} runs)")
+    if failed:
+        raise SystemExit(f"{len(failed)} jobs failed: {', '.join(job.name for job, _ in failed)}; rerun to retry them")
+    return runs
+
+
+if __name__ == "__main__":
+    main()

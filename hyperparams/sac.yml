@@ -1,0 +1,44 @@
+# SAC (Stable-Baselines3) driven by the DGQL curriculum: the same noisy-replay envs and
+# CurriculumCallback as DGQL with QT-Opt (hyperparams/qtopt.yml), so that the grasping comparison
+# (dgql_sb3/experiments/grasping.py) can ask whether DGQL needs QT-Opt. The env settings and the
+# callback are those of qtopt.yml's entries of the same ids; the SAC settings are SB3's defaults
+# with the network, batch, gamma, buffer and learning_starts of QT-Opt's BinGrasp entries.
+# python -m dgql_sb3.zoo train --algo sac --env DGQL/BinGraspStateReplay-v0
+
+DGQL/BinGraspStateReplay-v0:
+  n_timesteps: 200000
+  policy: MlpPolicy
+  n_envs: 1
+  learning_rate: 0.0003
+  buffer_size: 200000
+  learning_starts: 1000
+  batch_size: 64
+  gamma: 0.9
+  tau: 0.005
+  policy_kwargs: "dict(net_arch=[64, 64])"
+  env_kwargs:
+    num_stages: 15
+    replay_noise: 0.05
+    start_pool_size: 64
+    fresh_replay_share: 0.1
+  callback:
+    - dgql_sb3.callbacks.CurriculumCallback:
+        threshold: 0.8
+        eval_freq: 500
+        n_eval_episodes: 10
+
+DGQL/BinGraspReplay-v0:
+  n_timesteps: 200000
+  policy: CnnPolicy
+  learning_rate: 0.0001
+  buffer_size: 50000
+  learning_starts: 1000
+  batch_size: 64
+  gamma: 0.9
+  tau: 0.005
+  policy_kwargs: "dict(net_arch=[256])"
+  callback:
+    - dgql_sb3.callbacks.CurriculumCallback:
+        threshold: 0.8
+        eval_freq: 5000
+        n_eval_episodes: 10

@@ -1,0 +1,132 @@
+"""The grasping comparison: the --quick suite end to end (a worker pool and Ray), skipping, schema, accounting."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("dgql_envs.bingrasp._robosuite")  # robosuite, quietly; skips without the robot extra
+
+import dgql_envs  # noqa: E402
+from dgql_sb3.experiments import grasping  # noqa: E402
+
+pytestmark = pytest.mark.robot
+ROOT = Path(__file__).resolve().parent.parent
+QUICK = grasping.PRESETS["quick"]
+#: The jobs the Ray test runs again (one of each kind: curriculum, offline-online, offline only).
+RAY_JOBS = ("--methods", "dgql", "cql", "bc", "--conditions", "demos100")
+
+
+def _comparable(path: Path) -> dict:
+    result = json.loads(path.read_text())
+    result.pop("wall_s")
+    return result
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The whole --quick suite (1 seed), run as a user runs it, on a local pool of 2 workers."""
+    out = tmp_path_factory.mktemp("grasping")
+    result = subprocess.run(
+        [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--seeds", "1", "--workers", "2",
+         "--no-progress", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "15 jobs: 0 finished (skipped), 15 to run" in result.stdout
+    return out
+
+
+def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> None:
+    names = sorted(path.stem for path in (suite / "jobs").glob("*.json"))
+    assert names == sorted(job.name for job in grasping.suite_jobs(grasping.METHODS, grasping.CONDITIONS, 1))
+    report = (suite / "grasping.md").read_text()
+    for row in ("| dgql | demos100 |", "| qtopt | scenes100 |", "| guide | demos1000 |", "| sac | demos100 |"):
+        assert row in report
+    assert "not reached" in report  # no method grasps with a 400-step budget and an 8-unit net
+    assert (suite / "grasping.png").stat().st_size > 20_000
+
+
+def test_grasping_json_has_the_issue_schema(suite: Path) -> None:
+    data = json.loads((suite / "grasping.json").read_text())
+    assert len(data["runs"]) == 15 and data["preset"]["name"] == "quick"
+    for run in data["runs"]:
+        assert set(grasping.RUN_KEYS) <= set(run)
+        assert run["method"] in grasping.METHODS and run["condition"] in grasping.CONDITIONS
+        assert isinstance(run["seed"], int) and isinstance(run["demos"], int)
+        assert 0.0 <= run["final_success"] <= 1.0 and run["final_success"] == run["curve"][-1][1]
+        assert all(len(point) == 2 for point in run["curve"])
+        steps = [point[0] for point in run["curve"]]
+        assert steps == sorted(steps) and steps[-1] == run["env_steps"]
+
+
+def test_accounting_counts_replayed_guide_and_evaluation_steps(suite: Path) -> None:
+    runs = {(r["method"], r["condition"]): r for r in json.loads((suite / "grasping.json").read_text())["runs"]}
+    for run in runs.values():
+        assert run["env_steps"] == run["policy_steps"] + run["replay_steps"] + run["eval_steps"]
+        if run["method"] != "bc":
+            assert QUICK.budget <= run["env_steps"] < QUICK.budget + 150  # stops at the budget (one reset over)
+    for method in ("dgql", "guide", "sac"):  # curriculum methods: replay (guide) and evaluation steps charged
+        run = runs[(method, "demos100")]
+        assert run["replay_steps"] > 0 and run["eval_steps"] > 0 and run["policy_steps"] < QUICK.budget
+        assert run["stage_curve"] and all(0 <= stage < 15 for _steps, stage, _success in run["stage_curve"])
+    for method in ("qtopt", "cql", "awac"):  # no replay; scenes100 resets to demo scenes without replaying
+        for condition in ("demos100", "scenes100"):
+            run = runs[(method, condition)]
+            assert run["replay_steps"] == run["eval_steps"] == 0 and run["policy_steps"] == run["env_steps"]
+    assert runs[("awac", "demos100")]["offline_gradient_steps"] == QUICK.offline_steps
+    assert runs[("guide", "demos100")]["offline_gradient_steps"] == QUICK.offline_steps  # its BC guide
+    bc = runs[("bc", "demos100")]
+    assert bc["env_steps"] == 0 and bc["offline_gradient_steps"] == QUICK.offline_steps and bc["curve"][0][0] == 0
+    assert runs[("qtopt", "demos100")]["demos"] == 0 and runs[("cql", "demos1000")]["demos"] == QUICK.demo_limit
+
+
+def test_rerunning_skips_finished_jobs_and_refuses_another_presets_files(suite: Path, capsys) -> None:
+    path = suite / "jobs" / "dgql__demos100__seed0.json"
+    before = path.read_text()
+    runs = grasping.main(["--quick", "--seeds", "1", "--no-progress", "--out", str(suite)])
+    assert "15 jobs: 15 finished (skipped), 0 to run" in capsys.readouterr().out
+    assert path.read_text() == before and len(runs) == 15
+    with pytest.raises(ValueError, match="use another --out"):
+        grasping.main(["--quick", "--budget", "500", "--methods", "dgql", "--seeds", "1", "--out", str(suite)])
+
+
+def test_a_partial_suite_gives_a_partial_table(suite: Path, tmp_path: Path) -> None:
+    (tmp_path / "jobs").mkdir()
+    for name in ("dgql__demos100__seed0", "qtopt__demos100__seed0"):
+        (tmp_path / "jobs" / f"{name}.json").write_text((suite / "jobs" / f"{name}.json").read_text())
+    grasping.main(["--quick", "--report-only", "--no-progress", "--out", str(tmp_path)])
+    rows = [line for line in (tmp_path / "grasping.md").read_text().splitlines() if line.startswith("| ")]
+    assert [row.split(" | ")[0:2] for row in rows[1:]] == [["| dgql", "demos100"], ["| qtopt", "demos100"]]
+
+
+def test_a_bad_job_file_is_refused(suite: Path, tmp_path: Path) -> None:
+    result = json.loads((suite / "jobs" / "dgql__demos100__seed0.json").read_text())
+    result["replay_steps"] += 1
+    (tmp_path / "bad.json").write_text(json.dumps(result))
+    with pytest.raises(ValueError, match="not policy \\+ replay \\+ eval"):
+        grasping.load_job_result(tmp_path / "bad.json")
+
+
+def test_held_out_scenes_are_no_demo_scenes() -> None:
+    for preset in grasping.PRESETS.values():
+        seeds = grasping.held_out_seeds(preset)
+        assert len(seeds) == preset.true_start_episodes and min(seeds) >= 1_000_000
+        for name in ("bingrasp_100.npz", "bingrasp_1000.npz"):
+            demo_seeds = {demo.reset_seed for demo in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}
+            assert not demo_seeds & set(seeds)
+
+
+def test_ray_gives_the_same_result_files_as_the_pool(suite: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    # --ray-address local starts ray.init(num_cpus=2): a real local Ray, its tasks in Ray's worker processes.
+    grasping.main(["--quick", "--seeds", "1", "--workers", "2", "--ray-address", "local", "--no-progress",
+                   "--out", str(tmp_path), *RAY_JOBS])  # fmt: skip
+    names = sorted(path.name for path in (tmp_path / "jobs").glob("*.json"))
+    assert names == ["bc__demos100__seed0.json", "cql__demos100__seed0.json", "dgql__demos100__seed0.json"]
+    for name in names:
+        assert _comparable(tmp_path / "jobs" / name) == _comparable(suite / "jobs" / name), name
