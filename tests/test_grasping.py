@@ -23,7 +23,7 @@ RAY_JOBS = ("--methods", "dgql", "cql", "bc", "--conditions", "demos100")
 
 def _comparable(path: Path) -> dict:
     result = json.loads(path.read_text())
-    result.pop("wall_s")
+    result.pop("wall_s"), result.pop("cpu_s")
     return result
 
 

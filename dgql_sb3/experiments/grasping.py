@@ -39,6 +39,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -314,7 +315,7 @@ class JobRecorder(BaseCallback):
 def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None) -> dict[str, Any]:
     """Train one (method, condition, seed), write its result file and return the result."""
     th.set_num_threads(1)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     seeds = held_out_seeds(preset)
     demos = demo_path(preset, job.condition, out / "jobs" / ".demos")
     num_demos = len(dgql_envs.load_demos(demos).demos)
@@ -381,6 +382,8 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             [r.timesteps + r.replay_steps + r.eval_steps, r.evaluated_stage, r.success] for r in curriculum.history
         ]  # fmt: skip
         env.close()
+        if job.method == "guide":
+            guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
     bar.close()
     result = {
         "method": job.method, "condition": job.condition, "demos": 0 if job.method == "qtopt" else num_demos,
@@ -388,6 +391,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         "eval_steps": eval_steps, "final_success": success, "curve": curve,
         "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
         "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
+        "cpu_s": round(time.process_time() - cpu_start, 1),
         "preset": preset_record(preset), "version": RESULT_VERSION,
     }  # fmt: skip
     write_json_atomically(out / "jobs" / f"{job.name}.json", result)
@@ -465,14 +469,16 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
 
 
 def _band(curves: list[list[list[float]]], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median, min and max over seeds of step-interpolated curves (each held at its last value)."""
+    """Median, min and max over seeds of step-interpolated curves (held at their last value, NaN before the first)."""
     values = []
     for curve in curves:
         steps, success = np.array(curve, dtype=float).T
         index = np.clip(np.searchsorted(steps, grid, side="right") - 1, 0, len(steps) - 1)
-        values.append(success[index])
+        values.append(np.where(grid < steps[0], np.nan, success[index]))
     stacked = np.array(values)
-    return np.median(stacked, axis=0), stacked.min(axis=0), stacked.max(axis=0)
+    with warnings.catch_warnings():  # grid points before every seed's first evaluation stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(stacked, axis=0), np.nanmin(stacked, axis=0), np.nanmax(stacked, axis=0)
 
 
 def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
@@ -502,6 +508,11 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
             median, low, high = _band([[[s, ok] for s, _stage, ok in c] for c in staged], grid)
             first.plot(grid, median, color="gray", label="at its current stage")
             first.fill_between(grid, low, high, color="gray", alpha=0.2)
+            stage_axis = first.twinx()
+            median, low, high = _band([[[s, stage] for s, stage, _ok in c] for c in staged], grid)
+            stage_axis.plot(grid, median, color="black", linestyle=":", label="stage (right axis)")
+            stage_axis.set(ylabel="curriculum stage (median)", ylim=(-0.5, None))
+            stage_axis.legend(fontsize=8, loc="lower right")
     first.set(title="2a: DGQL, 100 demos")
     for axis, (title, condition, methods) in zip(axes.flat[1:], panels, strict=False):
         for method in methods:
