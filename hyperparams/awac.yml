@@ -46,6 +46,9 @@ DGQL/BinGrasp-v0:
   gamma: 0.9
   policy_kwargs: "dict(net_arch=[256])"
 
+# The network and batch of QT-Opt's (and DGQL's) BinGraspState entry, so the grasping comparison
+# (dgql_sb3/experiments/grasping.py) compares methods, not model sizes: [256, 256] with batch 256
+# cost 4x QT-Opt's CPU time per gradient step (docs/grasping/README.md).
 DGQL/BinGraspState-v0:
   n_timesteps: 200000
   policy: MlpPolicy
@@ -55,6 +58,6 @@ DGQL/BinGraspState-v0:
   demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
   buffer_size: 200000
-  batch_size: 256
+  batch_size: 64
   gamma: 0.9
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[64, 64])"

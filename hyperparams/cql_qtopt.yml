@@ -31,6 +31,9 @@ DGQL/BinGrasp-v0:
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[256])"
 
+# The network and batch of QT-Opt's (and DGQL's) BinGraspState entry, so the grasping comparison
+# (dgql_sb3/experiments/grasping.py) compares methods, not model sizes: [256, 256] with batch 256
+# cost 25x QT-Opt's CPU time per gradient step (docs/grasping/README.md).
 DGQL/BinGraspState-v0:
   n_timesteps: 200000
   policy: MlpPolicy
@@ -41,9 +44,9 @@ DGQL/BinGraspState-v0:
   learning_rate: 0.0003
   buffer_size: 200000
   learning_starts: 1000
-  batch_size: 256
+  batch_size: 64
   gamma: 0.9
   exploration_fraction: 0.2
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[64, 64])"

@@ -18,7 +18,7 @@ Methods (hyperparameters read from ``hyperparams/<algo>.yml``, not copied):
 * ``guide``: the BC-guide curriculum (JSRL, paper A.2, ``DGQL/Guided-v0``): a BC clone (as ``bc``)
   rolls out the first steps, QT-Opt (``qtopt.yml``, plain id) learns the rest, driven by the
   ``CurriculumCallback`` and K of DGQL's entry.
-* ``sac``: SB3's SAC on DGQL's curriculum (``sac.yml``): does DGQL need QT-Opt?
+* ``sac``: SB3's SAC on DGQL's curriculum (``sac_dgql.yml``): does DGQL need QT-Opt?
 
 Conditions: ``demos100`` (Figure 2b; 2a is read from its DGQL jobs), ``demos1000`` (2d),
 ``scenes100`` (2c: the baselines reset only to the 100 demo scenes, ``curriculum_stage=0`` of the
@@ -348,7 +348,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
         elif job.method in ("dgql", "sac"):
-            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac", preset.replay_id)
+            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id)
             env_id, env_kwargs = preset.replay_id, {**entry.get("env_kwargs", {}), "demos": str(demos)}
             algo_cls = QTOpt if job.method == "dgql" else SAC
         else:

@@ -3,7 +3,9 @@
 # (dgql_sb3/experiments/grasping.py) can ask whether DGQL needs QT-Opt. The env settings and the
 # callback are those of qtopt.yml's entries of the same ids; the SAC settings are SB3's defaults
 # with the network, batch, gamma, buffer and learning_starts of QT-Opt's BinGrasp entries.
-# python -m dgql_sb3.zoo train --algo sac --env DGQL/BinGraspStateReplay-v0
+# Named sac_dgql.yml, not sac.yml: the zoo entry reads hyperparams/<algo>.yml by default and a sac.yml
+# here would hide rl_zoo3's own SAC settings for every other env.
+# python -m dgql_sb3.zoo train --algo sac --env DGQL/BinGraspStateReplay-v0 -conf hyperparams/sac_dgql.yml
 
 DGQL/BinGraspStateReplay-v0:
   n_timesteps: 200000
