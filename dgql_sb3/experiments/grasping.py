@@ -112,7 +112,7 @@ PRESETS = {
                   true_start_every=5_000, true_start_episodes=20),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
     "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
-                    true_start_every=20_000, true_start_episodes=50, device="cuda"),
+                    true_start_every=20_000, true_start_episodes=50, device="auto"),
     # Tiny budgets and nets: the suite end to end in a test.
     "quick": Preset("quick", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400,
                     true_start_every=200, true_start_episodes=1, demo_limit=4, net_arch=(8,), batch_size=16,
@@ -154,7 +154,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--preset",
         choices=("cpu", "paper"),
         default=defaults.preset,
-        help="cpu: state ids, MLP heads, ~8 CPU-hours for 3 seeds; paper: image ids, CNN heads",
+        help="cpu: state ids, MLP heads, 60,000 env steps per job, ~7 CPU-hours for 3 seeds; "
+        "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
     parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
@@ -184,7 +185,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--ray-address",
         default=None,
         help="run the jobs as Ray tasks: a cluster address, 'auto', or 'local' (a local Ray "
-        "with --workers CPUs); one CPU (paper preset: one GPU) per job",
+        "with --workers CPUs); one CPU per job (paper preset: and one GPU, where the cluster has them)",
     )
     parser.add_argument(
         "--out",
@@ -385,6 +386,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         if job.method == "guide":
             guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
     bar.close()
+    eval_env.close()
     result = {
         "method": job.method, "condition": job.condition, "demos": 0 if job.method == "qtopt" else num_demos,
         "seed": job.seed, "env_steps": env_steps, "policy_steps": policy_steps, "replay_steps": replay_steps,
@@ -550,7 +552,10 @@ def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress
 
 def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
             on_done: Callable[[Job, BaseException | None], None]) -> None:  # fmt: skip
-    """The jobs as Ray tasks, one CPU (or, with ``device="cuda"``, one GPU) each."""
+    """The jobs as Ray tasks, their files written here.
+
+    One CPU per job, and one GPU too where the preset's device is not ``"cpu"`` and the cluster has GPUs.
+    """
     try:
         import ray
     except ImportError:
@@ -558,7 +563,7 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(num_cpus=workers) if address == "local" else ray.init(address=address)
-    gpus = 1 if preset.device == "cuda" else 0
+    gpus = 1 if preset.device != "cpu" and ray.cluster_resources().get("GPU", 0) > 0 else 0
     task = ray.remote(num_cpus=1, num_gpus=gpus)(run_job)
     pending = {task.remote(job, preset, out.resolve(), None): job for job in jobs}
     try:
@@ -566,7 +571,8 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
             (ref,), _ = ray.wait(list(pending), num_returns=1)
             job = pending.pop(ref)
             try:
-                ray.get(ref)
+                # Written again here: on a cluster the task's own file lies on the node that ran it.
+                write_json_atomically(out / "jobs" / f"{job.name}.json", ray.get(ref))
                 on_done(job, None)
             except ray.exceptions.RayError as error:
                 on_done(job, error)
