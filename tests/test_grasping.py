@@ -130,3 +130,21 @@ def test_ray_gives_the_same_result_files_as_the_pool(suite: Path, tmp_path: Path
     assert names == ["bc__demos100__seed0.json", "cql__demos100__seed0.json", "dgql__demos100__seed0.json"]
     for name in names:
         assert _comparable(tmp_path / "jobs" / name) == _comparable(suite / "jobs" / name), name
+
+
+def test_a_failing_job_loses_only_itself_and_the_rerun_runs_only_it(tmp_path: Path, capsys) -> None:
+    # An unreadable demo set (its quick-preset cache file) makes the demos1000 job fail for real.
+    bad = tmp_path / "jobs" / ".demos" / f"first{QUICK.demo_limit}_bingrasp_1000.npz"
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"not a demo set")
+    command = ["--quick", "--methods", "bc", "--conditions", "demos100", "demos1000", "--seeds", "1",
+               "--no-progress", "--out", str(tmp_path)]  # fmt: skip
+    with pytest.raises(SystemExit, match="1 jobs failed: bc__demos1000__seed0"):
+        grasping.main(command)
+    assert [p.name for p in (tmp_path / "jobs").glob("*.json")] == ["bc__demos100__seed0.json"]
+    assert "| bc | demos100 |" in (tmp_path / "grasping.md").read_text()  # the report has the finished job
+    bad.unlink()
+    capsys.readouterr()
+    grasping.main(command)
+    assert "2 jobs: 1 finished (skipped), 1 to run" in capsys.readouterr().out
+    assert len(list((tmp_path / "jobs").glob("*.json"))) == 2
