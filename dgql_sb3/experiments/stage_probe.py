@@ -10,7 +10,9 @@ reuse) at the stage on ``--episodes`` seeds and prints, averaged over those star
 * Q of "terminate" in the state one lift step later (what the lift's TD target bootstraps from).
 
 It tells apart "the critic ranks the actions wrongly" from "the critic is right but CEM does not
-find its argmax" and from "the critic has not seen the transitions".
+find its argmax" and from "the critic has not seen the transitions". ``--trace N`` also prints N
+greedy episodes step by step: gripper command (C closed / o open, T terminate), dz, finger opening
+and the highest object's height (the success line is 0.91 m).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stage", type=int, required=True, help="the curriculum stage to probe")
     parser.add_argument("--episodes", type=int, default=30, help="starts to average over (seeds 1000, 1001, ...)")
     parser.add_argument("--env-id", default="DGQL/BinGraspStateReplay-v0", help="the id the model was trained on")
+    parser.add_argument("--trace", type=int, default=0, help="also print this many greedy episodes step by step")
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
     env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
@@ -76,6 +79,25 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.model} at stage {args.stage} of {kwargs.get('num_stages')}, {args.episodes} starts:")
     for name, values in rows.items():
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
+    for i in range(args.trace):
+        print(f"greedy episode from seed {1000 + i}: {trace_episode(model, env, 1000 + i)}")
+
+
+def trace_episode(model: QTOpt, env: gym.Env, seed: int, max_steps: int = 20) -> str:
+    """One greedy episode, a token per step: grip/terminate commands, dz, finger opening, top object height."""
+    base = env.unwrapped
+    obs, _ = env.reset(seed=seed)
+    tokens, reward = [], 0.0
+    for _ in range(max_steps):
+        action, _ = model.predict(obs, deterministic=True)
+        obs, step_reward, terminated, truncated, _ = env.step(action)
+        reward = float(step_reward)
+        height = float(base.task.object_positions()[:, 2].max())  # type: ignore[attr-defined]
+        command = ("C" if action[4] > 0 else "o") + ("T" if action[5] > 0 else "")
+        tokens.append(f"{command} dz{action[2]:+.1f} f{base.finger_opening:.3f} z{height:.3f}")  # type: ignore[attr-defined]
+        if terminated or truncated:
+            break
+    return f"reward {reward:.0f}: " + " | ".join(tokens)
 
 
 if __name__ == "__main__":
