@@ -37,11 +37,10 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 import dgql_envs
 from dgql_sb3 import QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
-from dgql_sb3.experiments.hyperparams import read_hyperparams
+from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams
 
 #: Scene seeds of the true-start evaluation: far above every shipped demo's reset seed.
 HELD_OUT_SEED_START = 1_000_000
-_NOT_MODEL_KWARGS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback")
 
 
 @dataclass
@@ -200,15 +199,15 @@ def main(argv: list[str] | None = None) -> None:
         dgql_envs.EnvMaker(args.env_id, **env_kwargs), n_envs=n_envs, seed=args.seed,
         vec_env_cls=SubprocVecEnv if n_envs > 1 else None,
     )  # fmt: skip
-    model_kwargs = {k: v for k, v in entry.items() if k not in _NOT_MODEL_KWARGS}
-    model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **model_kwargs)
+    kwargs = model_kwargs(entry)
+    model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
     callbacks = build_callbacks(entry)
     curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
     if len(curricula) != 1:
         raise ValueError(f"{args.env_id}'s entry in qtopt.yml must name one CurriculumCallback")
     held_out = [HELD_OUT_SEED_START, HELD_OUT_SEED_START + args.true_start_episodes - 1]
     settings = {"env_id": args.env_id, "seed": args.seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
-                "model": {k: str(v) for k, v in model_kwargs.items()}, "minutes": args.minutes,
+                "model": {k: str(v) for k, v in kwargs.items()}, "minutes": args.minutes,
                 "held_out_seeds": held_out}  # fmt: skip
     recorder = RunRecorder(curricula[0], args, settings)
     model.learn(int(entry["n_timesteps"]), callback=CallbackList([*callbacks, recorder]))

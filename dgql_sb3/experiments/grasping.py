@@ -65,7 +65,7 @@ from dgql_sb3.experiments.bingrasp_run import (
     true_start_success,
     write_json_atomically,
 )
-from dgql_sb3.experiments.hyperparams import read_hyperparams
+from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
 CONDITIONS = ("demos100", "demos1000", "scenes100")
@@ -82,7 +82,6 @@ DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", 
 RUN_KEYS = ("method", "condition", "demos", "seed", "env_steps", "policy_steps", "replay_steps", "eval_steps",
             "final_success", "curve")  # fmt: skip
 RESULT_VERSION = 1
-_NOT_MODEL_KWARGS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "demos")
 
 
 @dataclass(frozen=True)
@@ -265,10 +264,6 @@ def preset_record(preset: Preset) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
 
 
-def model_kwargs(entry: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in entry.items() if k not in _NOT_MODEL_KWARGS}
-
-
 class JobRecorder(BaseCallback):
     """Charges env steps to the budget, evaluates from the true start on the held-out scenes, stops at the budget."""
 
@@ -328,7 +323,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     if job.method in ("bc", "guide"):
         entry = hyperparams(preset, "bc", preset.plain_id)
         bc = BC(entry["policy"], preset.plain_id, demos=demos, seed=job.seed, device=preset.device,
-                **{k: v for k, v in model_kwargs(entry).items() if k != "gradient_steps"})  # fmt: skip
+                **model_kwargs(entry, drop=("demos", "gradient_steps")))  # fmt: skip
         offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
         bc.pretrain(offline_steps)
     if job.method == "bc":
@@ -363,7 +358,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
             algo_cls = baselines[job.method]
         env = make_vec_env(env_id, n_envs=1, seed=job.seed, env_kwargs=env_kwargs)
-        kwargs = model_kwargs(entry)
+        kwargs = model_kwargs(entry, drop=("demos",))
         if "demos" in entry:
             kwargs["demos"] = entry["demos"]
         model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)

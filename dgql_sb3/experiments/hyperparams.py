@@ -16,6 +16,9 @@ import yaml
 
 from dgql_sb3.zoo import HYPERPARAMS_DIR
 
+#: Keys of an rl_zoo3 entry that rl_zoo3 itself consumes: everything else goes to the algorithm.
+ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "env_wrapper", "normalize", "frame_stack")
+
 
 def parse_kwargs_string(text: str, key: str = "policy_kwargs") -> dict[str, Any]:
     """``"dict(net_arch=[64, 64])"`` -> ``{"net_arch": [64, 64]}`` (literals only).
@@ -64,3 +67,12 @@ def read_hyperparams(algo: str, env_id: str, folder: Path = HYPERPARAMS_DIR) -> 
     if isinstance(entry.get("policy_kwargs"), str):
         entry["policy_kwargs"] = parse_kwargs_string(entry["policy_kwargs"])
     return entry
+
+
+def model_kwargs(entry: dict[str, Any], drop: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The constructor kwargs of the algorithm in an entry: all but :data:`ZOO_KEYS` and ``drop``.
+
+    >>> model_kwargs({"n_timesteps": 10, "policy": "MlpPolicy", "gamma": 0.9, "demos": "x.npz"}, drop=("demos",))
+    {'gamma': 0.9}
+    """
+    return {key: value for key, value in entry.items() if key not in ZOO_KEYS and key not in drop}

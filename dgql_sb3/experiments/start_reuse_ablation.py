@@ -32,7 +32,7 @@ import dgql_envs
 from dgql_sb3 import QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
 from dgql_sb3.experiments.bingrasp_run import build_callbacks, write_json_atomically
-from dgql_sb3.experiments.hyperparams import read_hyperparams
+from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams
 
 BINGRASP = "DGQL/BinGraspStateReplay-v0"
 #: env id -> (algorithm name in hyperparams/, its class, seeds)
@@ -85,8 +85,7 @@ def run_one(env_id: str, reuse: bool, seed: int, args: Args) -> dict[str, Any]:
     env_kwargs = {**entry.get("env_kwargs", {}), **(reuse_settings(env_id) if reuse else {"start_pool_size": 0})}
     budget = args.bingrasp_steps if env_id == BINGRASP else int(entry["n_timesteps"])
     env = make_vec_env(dgql_envs.EnvMaker(env_id, **env_kwargs), n_envs=1, seed=seed)
-    skip = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback")
-    model = cls(entry["policy"], env, seed=seed, device="cpu", **{k: v for k, v in entry.items() if k not in skip})
+    model = cls(entry["policy"], env, seed=seed, device="cpu", **model_kwargs(entry))
     (curriculum,) = [c for c in build_callbacks(entry) if isinstance(c, CurriculumCallback)]
     clock = StageClock(curriculum)
     model.learn(budget, callback=CallbackList([curriculum, clock]))
