@@ -61,3 +61,4 @@ DGQL/BinGraspState-v0:
   batch_size: 64
   gamma: 0.9
   policy_kwargs: "dict(net_arch=[64, 64])"
+  normalize: "{'norm_obs': True, 'norm_reward': False}"  # as QT-Opt's BinGraspState entry (qtopt.yml)

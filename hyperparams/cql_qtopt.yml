@@ -50,3 +50,4 @@ DGQL/BinGraspState-v0:
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[64, 64])"
+  normalize: "{'norm_obs': True, 'norm_reward': False}"  # as QT-Opt's BinGraspState entry (qtopt.yml)

@@ -59,6 +59,11 @@ DGQL/BinGraspState-v0: &bingrasp-state
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[64, 64])"
+  # Observations normalized by running statistics (VecNormalize; rewards left alone): with raw
+  # state features a 1 cm object height is 0.01 of input, and QT-Opt took 12k policy steps to learn
+  # "lift once, then terminate" at stage 13 (0.3-0.6 greedy success); normalized, 2k steps, 0.85-0.95
+  # (docs/results.md, "DGQL on BinGrasp: what the stall was").
+  normalize: "{'norm_obs': True, 'norm_reward': False}"
 
 # DGQL: QT-Opt + the noisy-replay curriculum (shipped demos loaded by the Replay id).
 DGQL/BinGraspReplay-v0:

@@ -18,6 +18,7 @@ DGQL/BinGraspStateReplay-v0:
   gamma: 0.9
   tau: 0.005
   policy_kwargs: "dict(net_arch=[64, 64])"
+  normalize: "{'norm_obs': True, 'norm_reward': False}"  # as QT-Opt's BinGraspState entry (qtopt.yml)
   env_kwargs:
     num_stages: 15
     replay_noise: 0.05

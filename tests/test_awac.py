@@ -61,3 +61,24 @@ def test_bingrasp_smoke() -> None:
         )
         model.learn(200)
         assert model.num_timesteps == 200
+
+
+def test_demo_observations_count_in_vecnormalize_statistics_before_offline_training() -> None:
+    """Behind VecNormalize, the offline start sees the demos normalized by the demos' own statistics."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from dgql_sb3.buffers import demo_transitions
+
+    demos = controller_demos(gain=0.3)
+    env = VecNormalize(make_vec_env(ENV_ID, n_envs=1, seed=0), norm_reward=False)
+    model = AWAC("MlpPolicy", env, demos=demos, offline_steps=5, seed=0, batch_size=16,
+                 policy_kwargs=dict(net_arch=[16]))  # fmt: skip
+    model.learn(1)
+    transitions = demo_transitions(demos)
+    seen = np.concatenate([transitions.observations, transitions.next_observations])
+    # The statistics hold the demos (and the few env observations since): their mean and spread.
+    assert env.obs_rms.count > len(seen)
+    np.testing.assert_allclose(env.obs_rms.mean, seen.mean(axis=0), atol=0.05 * (1 + np.abs(seen).max()))
+    normalized = env.normalize_obs(seen)
+    assert np.all(np.abs(normalized.mean(axis=0)) < 0.2) and np.all(np.abs(normalized.std(axis=0) - 1) < 0.2)

@@ -2,18 +2,20 @@
 
 import json
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 pytest.importorskip("dgql_envs.bingrasp._robosuite")
 
 import dgql_envs  # noqa: E402
-from dgql_sb3.experiments import bingrasp_run  # noqa: E402
+from dgql_sb3.experiments import bingrasp_run, stage_probe  # noqa: E402
 from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams  # noqa: E402
 
 pytestmark = pytest.mark.robot
 
 
-def test_a_short_run_writes_its_record_plot_and_model(tmp_path):
+def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     out = tmp_path / "run"
     bingrasp_run.main(
         ["--minutes", "0.15", "--true-start-every", "100", "--true-start-episodes", "1", "--out", str(out)]
@@ -28,3 +30,41 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path):
     assert result["settings"]["held_out_seeds"][0] > max(demo_seeds)
     assert out.with_suffix(".png").stat().st_size > 0 and out.with_suffix(".zip").stat().st_size > 0
     assert "n_timesteps" not in model_kwargs(entry) and model_kwargs(entry)["gamma"] == entry["gamma"]
+    # The entry normalizes observations: the statistics are saved beside the model, and the stage
+    # probe feeds the model normalized observations from them.
+    assert result["settings"]["normalize"] == {"norm_obs": True, "norm_reward": False, "gamma": entry["gamma"]}
+    statistics = out.with_suffix(".vecnormalize.pkl")
+    assert statistics.stat().st_size > 0
+    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1"])
+    printed = capsys.readouterr().out
+    assert "Q(terminate)" in printed and "success: greedy" in printed
+    probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0"), statistics)
+    raw, _ = probe_env.env.reset(seed=0)
+    seen, _ = probe_env.reset(seed=0)
+    assert not np.allclose(raw, seen) and np.all(np.abs(seen) <= 10)
+
+
+def test_overrides_reach_the_model_and_are_recorded(tmp_path):
+    out = tmp_path / "run"
+    bingrasp_run.main(
+        ["--minutes", "0.05", "--true-start-every", "10000", "--true-start-episodes", "1", "--out", str(out),
+         "--set", "noise_type=normal", "--set", "noise_std=0.3", "--set", "normalize=false"]
+    )  # fmt: skip
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert result["settings"]["overrides"] == ["noise_type=normal", "noise_std=0.3", "normalize=false"]
+    assert result["settings"]["normalize"] is None
+    assert "NormalActionNoise" in result["settings"]["model"]["action_noise"]
+    assert not out.with_suffix(".vecnormalize.pkl").exists()
+
+
+def test_the_fixed_stage_check_runs_both_inputs_and_skips_finished_runs(tmp_path, capsys):
+    from dgql_sb3.experiments import fixed_stage
+
+    out = tmp_path / "fixed.json"
+    argv = ["--stage", "14", "--steps", "40", "--eval-every", "20", "--episodes", "1", "--out", str(out)]
+    runs = fixed_stage.main(argv)
+    assert sorted(r["variant"] for r in runs) == ["normalized", "raw"]
+    assert all([step for step, _ in r["curve"]] == [20, 40] for r in runs)
+    before = out.read_text()
+    assert len(fixed_stage.main(argv)) == 2 and out.read_text() == before  # nothing rerun
+    assert "| 14 | normalized | 0 |" in capsys.readouterr().out

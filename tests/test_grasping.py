@@ -95,6 +95,19 @@ def test_rerunning_skips_finished_jobs_and_refuses_another_presets_files(suite: 
         grasping.main(["--quick", "--budget", "500", "--methods", "dgql", "--seeds", "1", "--out", str(suite)])
 
 
+def test_a_finished_job_of_other_hyperparameters_is_not_skipped_silently(suite: Path, tmp_path: Path) -> None:
+    name = "dgql__demos100__seed0.json"
+    result = json.loads((suite / "jobs" / name).read_text())
+    (entry,) = result["hyperparams"].values()  # the job's one YAML entry, as the YAML gives it today
+    assert entry["gamma"] == 0.9 and entry["normalize"] == "{'norm_obs': True, 'norm_reward': False}"
+    entry["gamma"] = 0.99  # as if the job had been trained before the YAML changed
+    (tmp_path / "jobs").mkdir()
+    (tmp_path / "jobs" / name).write_text(json.dumps(result))
+    with pytest.raises(ValueError, match="other hyperparameters"):
+        grasping.main(["--quick", "--seeds", "1", "--methods", "dgql", "--conditions", "demos100",
+                       "--no-progress", "--out", str(tmp_path)])  # fmt: skip
+
+
 def test_a_partial_suite_gives_a_partial_table(suite: Path, tmp_path: Path) -> None:
     (tmp_path / "jobs").mkdir()
     for name in ("dgql__demos100__seed0", "qtopt__demos100__seed0"):

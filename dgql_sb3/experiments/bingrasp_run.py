@@ -24,7 +24,7 @@ import json
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,12 +32,12 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import SubprocVecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
 
 import dgql_envs
 from dgql_sb3 import QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
-from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams
+from dgql_sb3.experiments.hyperparams import apply_overrides, model_kwargs, normalize_kwargs, read_hyperparams
 
 #: Scene seeds of the true-start evaluation: far above every shipped demo's reset seed.
 HELD_OUT_SEED_START = 1_000_000
@@ -51,6 +51,7 @@ class Args:
     true_start_every: int = 5000
     true_start_episodes: int = 20
     out: Path = Path("docs/bingrasp_run/dgql_seed0")
+    set: list[str] = field(default_factory=list)
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -67,6 +68,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--true-start-episodes", type=int, default=defaults.true_start_episodes,
         help="held-out scenes per true-start evaluation (the same scenes every time)",
     )  # fmt: skip
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a key of the qtopt.yml entry (env_kwargs.KEY=VALUE for an env kwarg); repeatable",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=defaults.out, help="output prefix: writes <out>.json and <out>.png")
     return Args(**vars(parser.parse_args(argv)))
 
@@ -80,13 +85,20 @@ def write_json_atomically(path: Path, payload: dict[str, Any]) -> None:
 
 
 def true_start_success(model: QTOpt, env: Any, seeds: list[int]) -> tuple[float, int]:
-    """Greedy success from the true start on the given scenes, and the env steps it took."""
+    """Greedy success from the true start on the given scenes, and the env steps it took.
+
+    ``env`` is a plain Gymnasium env; when the model trained behind ``VecNormalize``, its current
+    statistics normalize the observations the model sees (they are not updated here).
+    """
+    get_vec_normalize = getattr(model, "get_vec_normalize_env", None)
+    vec_normalize = get_vec_normalize() if get_vec_normalize is not None else None
     successes, steps = [], 0
     for seed in seeds:
         obs, info = env.reset(seed=seed)
         done = False
         while not done:
-            action, _ = model.predict(obs, deterministic=True)
+            seen = obs if vec_normalize is None else vec_normalize.normalize_obs(obs)
+            action, _ = model.predict(seen, deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             done = terminated or truncated
@@ -189,7 +201,7 @@ def plot(path: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     th.set_num_threads(1)
-    entry = read_hyperparams("qtopt", args.env_id)
+    entry = apply_overrides(read_hyperparams("qtopt", args.env_id), args.set)
     env_kwargs = dict(entry.get("env_kwargs", {}))
     n_envs = int(entry.get("n_envs", 1))
     demo_seeds = {d.reset_seed for name in ("bingrasp_100.npz", "bingrasp_1000.npz")
@@ -199,7 +211,10 @@ def main(argv: list[str] | None = None) -> None:
         dgql_envs.EnvMaker(args.env_id, **env_kwargs), n_envs=n_envs, seed=args.seed,
         vec_env_cls=SubprocVecEnv if n_envs > 1 else None,
     )  # fmt: skip
-    kwargs = model_kwargs(entry)
+    normalize = normalize_kwargs(entry)
+    vec_normalize = None if normalize is None else VecNormalize(env, **normalize)
+    env = vec_normalize or env
+    kwargs = model_kwargs(entry, n_actions=int(np.prod(env.action_space.shape or ())))
     model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
     callbacks = build_callbacks(entry)
     curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
@@ -208,11 +223,13 @@ def main(argv: list[str] | None = None) -> None:
     held_out = [HELD_OUT_SEED_START, HELD_OUT_SEED_START + args.true_start_episodes - 1]
     settings = {"env_id": args.env_id, "seed": args.seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
                 "model": {k: str(v) for k, v in kwargs.items()}, "minutes": args.minutes,
-                "held_out_seeds": held_out}  # fmt: skip
+                "held_out_seeds": held_out, "overrides": args.set, "normalize": normalize}  # fmt: skip
     recorder = RunRecorder(curricula[0], args, settings)
     model.learn(int(entry["n_timesteps"]), callback=CallbackList([*callbacks, recorder]))
     recorder.save(time.perf_counter() - recorder.start)
     model.save(args.out.with_suffix(".zip"))  # for looking at its Q-values afterwards
+    if vec_normalize is not None:  # the statistics the model's inputs need (stage_probe reads them)
+        vec_normalize.save(str(args.out.with_suffix(".vecnormalize.pkl")))
     env.close()
     plot(args.out)
     print(f"stage {curricula[0].stage} of {curricula[0].num_stages - 1}..0 after {model.num_timesteps} policy steps; "

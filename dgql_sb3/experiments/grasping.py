@@ -54,6 +54,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 import dgql_envs
@@ -65,7 +66,7 @@ from dgql_sb3.experiments.bingrasp_run import (
     true_start_success,
     write_json_atomically,
 )
-from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams
+from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
 CONDITIONS = ("demos100", "demos1000", "scenes100")
@@ -259,6 +260,41 @@ def hyperparams(preset: Preset, algo: str, env_id: str) -> dict[str, Any]:
     return entry
 
 
+#: The YAML entries (algorithm file, which id: plain or replay) a method's jobs read.
+METHOD_ENTRIES: dict[str, tuple[tuple[str, str], ...]] = {
+    "dgql": (("qtopt", "replay"),),
+    "qtopt": (("qtopt", "plain"),),
+    "bc": (("bc", "plain"),),
+    "cql": (("cql_qtopt", "plain"),),
+    "awac": (("awac", "plain"),),
+    "guide": (("bc", "plain"), ("qtopt", "plain"), ("qtopt", "replay")),
+    "sac": (("sac_dgql", "replay"),),
+}
+
+
+def job_hyperparams(job: Job, preset: Preset) -> dict[str, Any]:
+    """Every YAML entry a job reads (with the preset's overrides), as it reads back from a job file.
+
+    Stored in the job file; a finished job whose entries have changed since is not skipped silently.
+    """
+    entries = {}
+    for algo, which in METHOD_ENTRIES[job.method]:
+        env_id = preset.plain_id if which == "plain" else preset.replay_id
+        entries[f"{algo}.yml {env_id}"] = hyperparams(preset, algo, env_id)
+    return json.loads(json.dumps(entries, default=str))  # type: ignore[no-any-return]
+
+
+def check_finished_job(path: Path, job: Job, preset: Preset) -> None:
+    """Raise unless the finished job at ``path`` is valid and ran this preset with today's YAML entries."""
+    result = load_job_result(path, preset)
+    if result.get("hyperparams") != job_hyperparams(job, preset):
+        raise ValueError(
+            f"{path} was trained with other hyperparameters than hyperparams/*.yml gives now "
+            f"(recorded: {result.get('hyperparams', 'none, an older job file')}); delete it to rerun the job "
+            "with today's entries, or use another --out"
+        )
+
+
 def preset_record(preset: Preset) -> dict[str, Any]:
     """The preset as it reads back from a job file (JSON: tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
@@ -358,7 +394,10 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
             algo_cls = baselines[job.method]
         env = make_vec_env(env_id, n_envs=1, seed=job.seed, env_kwargs=env_kwargs)
-        kwargs = model_kwargs(entry, drop=("demos",))
+        normalize = normalize_kwargs(entry)
+        if normalize is not None:  # rl_zoo3's `normalize` key; true-start evaluations use its statistics
+            env = VecNormalize(env, **normalize)
+        kwargs = model_kwargs(entry, drop=("demos",), n_actions=int(np.prod(env.action_space.shape or ())))
         if "demos" in entry:
             kwargs["demos"] = entry["demos"]
         model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)
@@ -389,7 +428,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
         "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
         "cpu_s": round(time.process_time() - cpu_start, 1),
-        "preset": preset_record(preset), "version": RESULT_VERSION,
+        "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset), "version": RESULT_VERSION,
     }  # fmt: skip
     write_json_atomically(out / "jobs" / f"{job.name}.json", result)
     return result
@@ -585,8 +624,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     held_out_seeds(preset)  # fail before any job if the held-out scenes were demo scenes
     jobs = [] if args.report_only else suite_jobs(args.methods, args.conditions, args.seeds)
     done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
-    for job in done:
-        load_job_result(out / "jobs" / f"{job.name}.json", preset)  # refuse another preset's files
+    for job in done:  # refuse another preset's files, and jobs of other hyperparameters
+        check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
     todo = [job for job in jobs if job not in done]
     print(f"{len(jobs)} jobs: {len(done)} finished (skipped), {len(todo)} to run; results in {out}")
     failed: list[tuple[Job, BaseException]] = []

@@ -12,12 +12,15 @@ import ast
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from dgql_sb3.zoo import HYPERPARAMS_DIR
 
 #: Keys of an rl_zoo3 entry that rl_zoo3 itself consumes: everything else goes to the algorithm.
 ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "env_wrapper", "normalize", "frame_stack")
+#: rl_zoo3's action-noise keys: turned into an SB3 ``action_noise`` (as rl_zoo3 does) by :func:`model_kwargs`.
+NOISE_KEYS = ("noise_type", "noise_std")
 
 
 def parse_kwargs_string(text: str, key: str = "policy_kwargs") -> dict[str, Any]:
@@ -69,10 +72,93 @@ def read_hyperparams(algo: str, env_id: str, folder: Path = HYPERPARAMS_DIR) -> 
     return entry
 
 
-def model_kwargs(entry: dict[str, Any], drop: tuple[str, ...] = ()) -> dict[str, Any]:
+def model_kwargs(entry: dict[str, Any], drop: tuple[str, ...] = (), n_actions: int | None = None) -> dict[str, Any]:
     """The constructor kwargs of the algorithm in an entry: all but :data:`ZOO_KEYS` and ``drop``.
+
+    ``noise_type`` (``"normal"`` or ``"ornstein-uhlenbeck"``) and ``noise_std`` become an SB3
+    ``action_noise`` of ``n_actions`` dimensions with that std in each, as rl_zoo3 builds it.
 
     >>> model_kwargs({"n_timesteps": 10, "policy": "MlpPolicy", "gamma": 0.9, "demos": "x.npz"}, drop=("demos",))
     {'gamma': 0.9}
+    >>> model_kwargs({"noise_type": "normal", "noise_std": 0.3}, n_actions=2)["action_noise"]
+    NormalActionNoise(mu=[0. 0.], sigma=[0.3 0.3])
+
+    Raises:
+        ValueError: an unknown ``noise_type``, a negative ``noise_std``, or noise without ``n_actions``.
     """
-    return {key: value for key, value in entry.items() if key not in ZOO_KEYS and key not in drop}
+    kwargs = {key: value for key, value in entry.items() if key not in (*ZOO_KEYS, *NOISE_KEYS, *drop)}
+    noise_type = entry.get("noise_type")
+    if noise_type is None:
+        if "noise_std" in entry:
+            raise ValueError("noise_std is set but noise_type is not: name 'normal' or 'ornstein-uhlenbeck'")
+        return kwargs
+    from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+    noises = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckActionNoise}
+    if noise_type not in noises:
+        raise ValueError(f"noise_type must be one of {sorted(noises)}, got {noise_type!r}")
+    std = float(entry.get("noise_std", 0.1))
+    if not std >= 0:
+        raise ValueError(f"noise_std must be >= 0, got {entry.get('noise_std')!r}")
+    if n_actions is None:
+        raise ValueError("action noise needs n_actions (the size of the Box action space)")
+    kwargs["action_noise"] = noises[noise_type](np.zeros(n_actions), std * np.ones(n_actions))
+    return kwargs
+
+
+def normalize_kwargs(entry: dict[str, Any]) -> dict[str, Any] | None:
+    """The ``VecNormalize`` kwargs an entry's ``normalize`` key asks for (``None``: no normalization).
+
+    rl_zoo3's forms: ``true`` (VecNormalize's defaults), ``false``, or a dict (or dict string) of
+    kwargs such as ``"{'norm_obs': True, 'norm_reward': False}"``. As in rl_zoo3, the entry's
+    ``gamma`` is passed on (it matters only for reward normalization).
+
+    >>> normalize_kwargs({"normalize": "{'norm_obs': True, 'norm_reward': False}", "gamma": 0.9})
+    {'norm_obs': True, 'norm_reward': False, 'gamma': 0.9}
+    >>> normalize_kwargs({}) is None
+    True
+
+    Raises:
+        ValueError: ``normalize`` is none of those forms.
+    """
+    value = entry.get("normalize", False)
+    if value is False:
+        return None
+    if value is True:
+        kwargs: dict[str, Any] = {}
+    elif isinstance(value, str):
+        kwargs = parse_kwargs_string(value, key="normalize")
+    elif isinstance(value, dict):
+        kwargs = dict(value)
+    else:
+        raise ValueError(f"normalize must be true, false or a dict of VecNormalize kwargs, got {value!r}")
+    if "gamma" in entry:
+        kwargs.setdefault("gamma", entry["gamma"])
+    return kwargs
+
+
+def apply_overrides(entry: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """A copy of ``entry`` with ``KEY=VALUE`` items set (``env_kwargs.KEY=VALUE`` for an env kwarg).
+
+    Values are read as YAML scalars (``0.3``, ``true``, ``normal``); ``policy_kwargs`` values are
+    parsed like the file's.
+
+    >>> apply_overrides({"gamma": 0.9, "env_kwargs": {"num_stages": 15}}, ["gamma=0.95", "env_kwargs.num_stages=25"])
+    {'gamma': 0.95, 'env_kwargs': {'num_stages': 25}}
+
+    Raises:
+        ValueError: an item without ``=``.
+    """
+    entry = {**entry, "env_kwargs": dict(entry.get("env_kwargs", {}))} if "env_kwargs" in entry else dict(entry)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"an override must read KEY=VALUE (or env_kwargs.KEY=VALUE), got {item!r}")
+        value = yaml.safe_load(text)
+        if key == "policy_kwargs" and isinstance(value, str):
+            value = parse_kwargs_string(value)
+        if key.startswith("env_kwargs."):
+            entry.setdefault("env_kwargs", {})[key.removeprefix("env_kwargs.")] = value
+        else:
+            entry[key] = value
+    return entry

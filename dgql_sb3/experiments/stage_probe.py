@@ -18,11 +18,13 @@ and the highest object's height (the success line is 0.91 m).
 from __future__ import annotations
 
 import argparse
+import pickle
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401
 from dgql_sb3 import QTOpt
@@ -30,6 +32,20 @@ from dgql_sb3.experiments.hyperparams import read_hyperparams
 
 TERMINATE = np.array([0, 0, 0, 0, 1, 1], dtype=np.float32)
 LIFT_CLOSED = np.array([0, 0, 1, 0, 1, -1], dtype=np.float32)
+
+
+class NormalizedObservations(gym.ObservationWrapper):
+    """The observations a model trained behind ``VecNormalize`` saw: its saved statistics, frozen."""
+
+    def __init__(self, env: gym.Env, statistics: Path) -> None:
+        super().__init__(env)
+        with open(statistics, "rb") as handle:
+            self.vec_normalize = pickle.load(handle)  # noqa: S301 (a file the run script wrote)
+        if not isinstance(self.vec_normalize, VecNormalize):
+            raise TypeError(f"{statistics} holds a {type(self.vec_normalize).__name__}, not VecNormalize statistics")
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return self.vec_normalize.normalize_obs(observation)
 
 
 def q_first_head(model: QTOpt, obs: np.ndarray, action: np.ndarray) -> float:
@@ -47,9 +63,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=30, help="starts to average over (seeds 1000, 1001, ...)")
     parser.add_argument("--env-id", default="DGQL/BinGraspStateReplay-v0", help="the id the model was trained on")
     parser.add_argument("--trace", type=int, default=0, help="also print this many greedy episodes step by step")
+    parser.add_argument(
+        "--vecnormalize", type=Path, default=None,
+        help="VecNormalize statistics the model trained with (default: MODEL.vecnormalize.pkl when it exists)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
-    env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
+    env: gym.Env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
+    statistics = args.vecnormalize or args.model.with_suffix(".vecnormalize.pkl")
+    if args.vecnormalize is not None or statistics.is_file():
+        env = NormalizedObservations(env, statistics)
     model = QTOpt.load(args.model, device="cpu")
     rows: dict[str, list[float]] = {name: [] for name in (
         "Q(terminate)", "Q(lift closed)", "Q(greedy)", "greedy closes", "greedy terminates",

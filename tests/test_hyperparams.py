@@ -1,0 +1,63 @@
+"""Reading YAML entries for the experiment scripts: action noise as rl_zoo3 builds it, overrides."""
+
+import numpy as np
+import pytest
+from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+from dgql_sb3 import QTOpt
+from dgql_sb3.experiments.hyperparams import apply_overrides, model_kwargs, read_hyperparams
+
+
+def test_noise_keys_become_an_action_noise_of_the_action_size():
+    kwargs = model_kwargs({"policy": "MlpPolicy", "gamma": 0.9, "noise_type": "normal", "noise_std": 0.3}, n_actions=6)
+    noise = kwargs.pop("action_noise")
+    assert kwargs == {"gamma": 0.9}
+    assert isinstance(noise, NormalActionNoise) and noise().shape == (6,)
+    np.testing.assert_allclose(noise._sigma, np.full(6, 0.3))
+    ou = model_kwargs({"noise_type": "ornstein-uhlenbeck", "noise_std": 0.2}, n_actions=2)["action_noise"]
+    assert isinstance(ou, OrnsteinUhlenbeckActionNoise)
+
+
+@pytest.mark.parametrize(
+    ("entry", "n_actions", "match"),
+    [
+        ({"noise_type": "uniform", "noise_std": 0.3}, 6, "noise_type must be one of"),
+        ({"noise_type": "normal", "noise_std": -0.1}, 6, "noise_std must be >= 0"),
+        ({"noise_std": 0.3}, 6, "noise_type is not"),
+        ({"noise_type": "normal", "noise_std": 0.3}, None, "needs n_actions"),
+    ],
+)
+def test_bad_noise_settings_are_refused(entry, n_actions, match):
+    with pytest.raises(ValueError, match=match):
+        model_kwargs(entry, n_actions=n_actions)
+
+
+def test_overrides_set_model_and_env_keys_without_touching_the_entry():
+    entry = read_hyperparams("qtopt", "DGQL/BinGraspStateReplay-v0")
+    changed = apply_overrides(
+        entry, ["noise_type=normal", "noise_std=0.3", "env_kwargs.num_stages=25", "policy_kwargs=dict(net_arch=[32])"]
+    )
+    assert changed["noise_type"] == "normal" and changed["noise_std"] == 0.3
+    assert changed["env_kwargs"]["num_stages"] == 25 and changed["policy_kwargs"] == {"net_arch": [32]}
+    assert entry["env_kwargs"]["num_stages"] == 15 and "noise_type" not in entry
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        apply_overrides(entry, ["noise_std"])
+
+
+def test_qtopt_explores_around_its_greedy_action_with_the_noise():
+    """With epsilon 0, the stored actions are the CEM-greedy ones plus the Gaussian noise."""
+    entry = {"noise_type": "normal", "noise_std": 0.3, "learning_starts": 0, "exploration_initial_eps": 0.0,
+             "exploration_final_eps": 0.0, "batch_size": 8}  # fmt: skip
+    model = QTOpt("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **model_kwargs(entry, n_actions=1))
+    model.learn(60)
+    buffer = model.replay_buffer
+    stored = buffer.actions[: buffer.pos, 0, 0]
+    greedy = model.policy.scale_action(model.predict(buffer.observations[: buffer.pos, 0], deterministic=True)[0])
+    # The critic changed while collecting, so compare spreads: the noise dominates the difference.
+    assert 0.15 < np.std(stored - greedy[:, 0]) < 0.6
+    plain = QTOpt("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", learning_starts=0, exploration_initial_eps=0.0,
+                  exploration_final_eps=0.0, batch_size=8)  # fmt: skip
+    plain.learn(60)
+    actions = plain.replay_buffer.actions[: plain.replay_buffer.pos, 0, 0]
+    assert model.action_noise is not None and plain.action_noise is None
+    assert not np.allclose(stored, actions)
