@@ -130,3 +130,25 @@ def test_bingrasp_smoke() -> None:
         )  # fmt: skip
         model.learn(200)
         assert model.num_timesteps == 200
+
+
+@pytest.mark.robot
+def test_one_dimension_exploration_redraws_one_component_of_the_greedy_action() -> None:
+    """On BinGrasp's 6-D actions an epsilon step keeps five components greedy and redraws one."""
+    with pytest.raises(ValueError, match="exploration_mode"):
+        QTOpt("MlpPolicy", gym.make(ENV_ID), exploration_mode="gaussian")
+    env = gym.make("DGQL/BinGraspState-v0")
+    observations = np.stack([env.reset(seed=seed)[0] for seed in range(200)])
+    changed = {}
+    for mode in ("one_dimension", "uniform"):
+        model = QTOpt("MlpPolicy", env, seed=0, exploration_mode=mode, policy_kwargs=dict(net_arch=[16]))
+        model.exploration_rate = 1.0  # every step explores
+        th.manual_seed(1)  # CEM draws its samples from torch's generator: the same greedy actions in both calls
+        greedy, _ = model.policy.predict(observations, deterministic=False)  # CEM alone, no epsilon step
+        th.manual_seed(1)
+        explored, _ = model.predict(observations, deterministic=False)
+        changed[mode] = ~np.isclose(greedy, explored)
+        assert np.all(np.abs(explored) <= 1.0)
+    assert np.all(changed["one_dimension"].sum(axis=1) == 1)  # one component redrawn, the rest greedy
+    assert np.bincount(np.argmax(changed["one_dimension"], axis=1), minlength=6).min() >= 15  # each of the 6
+    assert np.mean(changed["uniform"].sum(axis=1) == 6) > 0.95  # a whole new action

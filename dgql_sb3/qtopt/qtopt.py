@@ -20,6 +20,8 @@ from dgql_sb3.qtopt.policies import CnnPolicy, ContinuousQNetwork, MlpPolicy, Mu
 SelfQTOpt = TypeVar("SelfQTOpt", bound="QTOpt")
 
 _LOSSES = ("mse", "huber")
+#: What an epsilon step does: a whole uniform random action, or the greedy one with one component resampled.
+EXPLORATION_MODES = ("uniform", "one_dimension")
 
 
 class QTOpt(OffPolicyAlgorithm):
@@ -51,6 +53,10 @@ class QTOpt(OffPolicyAlgorithm):
         exploration_fraction: fraction of training over which epsilon decays.
         exploration_initial_eps: initial probability of a uniform random action.
         exploration_final_eps: final probability of a uniform random action.
+        exploration_mode: what an epsilon step takes: ``"uniform"`` (default, the paper's "random
+            policy"), a uniform random action; ``"one_dimension"``, the greedy action with one
+            component, chosen at random, redrawn uniformly in its bounds (a single deviation such as
+            "open the gripper" or "do not lift yet" while the rest stays greedy).
         loss: ``"mse"`` or ``"huber"`` TD loss.
         max_grad_norm: gradient clipping norm.
         stats_window_size: episodes averaged in the rollout logs.
@@ -93,6 +99,7 @@ class QTOpt(OffPolicyAlgorithm):
         exploration_fraction: float = 0.1,
         exploration_initial_eps: float = 0.5,
         exploration_final_eps: float = 0.1,
+        exploration_mode: str = "uniform",
         loss: str = "mse",
         max_grad_norm: float = 10.0,
         stats_window_size: int = 100,
@@ -105,6 +112,8 @@ class QTOpt(OffPolicyAlgorithm):
     ) -> None:
         if loss not in _LOSSES:
             raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
+        if exploration_mode not in EXPLORATION_MODES:
+            raise ValueError(f"exploration_mode must be one of {EXPLORATION_MODES}, got {exploration_mode!r}")
         for name, eps in (
             ("exploration_initial_eps", exploration_initial_eps),
             ("exploration_final_eps", exploration_final_eps),
@@ -147,6 +156,7 @@ class QTOpt(OffPolicyAlgorithm):
         self.exploration_fraction = exploration_fraction
         self.exploration_initial_eps = exploration_initial_eps
         self.exploration_final_eps = exploration_final_eps
+        self.exploration_mode = exploration_mode
         self.target_update_interval = target_update_interval
         self.loss = loss
         self.max_grad_norm = max_grad_norm
@@ -235,7 +245,7 @@ class QTOpt(OffPolicyAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """The CEM-greedy action; if not ``deterministic``, a uniform random one with probability epsilon."""
+        """The CEM-greedy action; if not ``deterministic``, with probability epsilon an ``exploration_mode`` step."""
         action, state = self.policy.predict(observation, state, episode_start, deterministic)
         single = len(self.action_space.shape or ())
         if not deterministic and self.exploration_rate > 0:
@@ -244,7 +254,15 @@ class QTOpt(OffPolicyAlgorithm):
             explore = np.random.rand(len(batch)) < self.exploration_rate  # noqa: NPY002
             if explore.any():
                 batch = batch.copy()
-                batch[explore] = np.stack([self.action_space.sample() for _ in range(int(explore.sum()))])
+                if getattr(self, "exploration_mode", "uniform") == "one_dimension":
+                    rows = np.flatnonzero(explore)
+                    flat = batch.reshape(len(batch), -1)
+                    low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
+                    dims = np.random.randint(flat.shape[1], size=len(rows))  # noqa: NPY002
+                    flat[rows, dims] = np.random.uniform(low[dims], high[dims])  # noqa: NPY002
+                    batch = flat.reshape(batch.shape)
+                else:
+                    batch[explore] = np.stack([self.action_space.sample() for _ in range(int(explore.sum()))])
             action = batch if action.ndim > single else batch[0]
         return action, state
 
