@@ -68,3 +68,34 @@ def test_the_fixed_stage_check_runs_both_inputs_and_skips_finished_runs(tmp_path
     before = out.read_text()
     assert len(fixed_stage.main(argv)) == 2 and out.read_text() == before  # nothing rerun
     assert "| 14 | normalized | 0 |" in capsys.readouterr().out
+
+
+def test_a_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
+    out = tmp_path / "run"
+    first = ["--minutes", "0.1", "--checkpoint-minutes", "0.03", "--true-start-every", "150",
+             "--true-start-episodes", "1", "--out", str(out)]  # fmt: skip
+    bingrasp_run.main(first)
+    before = json.loads(out.with_suffix(".json").read_text())
+    checkpoint = before["checkpoint"]
+    assert checkpoint["policy_steps"] == before["policy_steps"] > 0  # the last checkpoint is at the end
+    for suffix in (".zip", ".vecnormalize.pkl", ".buffer.pkl"):
+        assert out.with_suffix(suffix).stat().st_size > 0
+    with pytest.raises(FileExistsError, match="--resume"):  # a second start would overwrite the run
+        bingrasp_run.main(first)
+    with pytest.raises(ValueError, match="other settings.*seed"):
+        bingrasp_run.main([*first[:-2], "--seed", "1", "--out", str(out), "--resume"])
+    bingrasp_run.main([*first[2:], "--minutes", "0.2", "--resume"])
+    after = json.loads(out.with_suffix(".json").read_text())
+    assert after["policy_steps"] > before["policy_steps"] and after["wall_s"] > before["wall_s"]
+    assert after["curriculum"][: checkpoint["records"]] == before["curriculum"][: checkpoint["records"]]
+    for key in ("replay_steps", "eval_steps", "restored_starts"):  # counts carried over, not restarted
+        assert after[key] >= checkpoint[key]
+    assert [r["policy_steps"] for r in after["true_start"]] == sorted(r["policy_steps"] for r in after["true_start"])
+    assert len({r["policy_steps"] for r in after["true_start"]}) == len(after["true_start"])
+    assert after["resumes"] == [{"policy_steps": checkpoint["policy_steps"], "wall_s": checkpoint["wall_s"],
+                                 "buffer": True}]  # fmt: skip
+    # Without the (uncommitted) buffer, as in a fresh clone: it goes on and says so.
+    out.with_suffix(".buffer.pkl").unlink()
+    bingrasp_run.main([*first[2:], "--minutes", "0.3", "--resume"])
+    last = json.loads(out.with_suffix(".json").read_text())
+    assert last["resumes"][-1]["buffer"] is False and last["policy_steps"] > after["policy_steps"]

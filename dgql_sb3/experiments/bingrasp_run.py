@@ -11,9 +11,14 @@
   the steps of which are counted apart (they are a measurement, not part of the method).
 
 Results are written atomically after every record (``<out>.json``), so an interrupted run keeps
-what it measured; the plot (``<out>.png``: stage against wall time, true-start success against env
-steps) and the model (``<out>.zip``) are written at the end. Env steps = policy + replayed +
-curriculum-evaluation steps.
+what it measured. Every ``--checkpoint-minutes`` and at the end the run also writes a checkpoint:
+the model (``<out>.zip``), its ``VecNormalize`` statistics (``<out>.vecnormalize.pkl``) and its
+replay buffer (``<out>.buffer.pkl``, large: git-ignored), each atomically, and the counts they
+stand for (``"checkpoint"`` in the JSON). ``--resume`` continues a run from its checkpoint until
+``--minutes`` of training in all sittings (same settings, or it refuses); without the buffer file
+(a fresh clone) it goes on with an empty buffer and says so in the JSON (``"resumes"``). The plot
+(``<out>.png``: stage against wall time, true-start success against env steps) is drawn at the
+end. Env steps = policy + replayed + curriculum-evaluation steps.
 """
 
 from __future__ import annotations
@@ -52,6 +57,8 @@ class Args:
     true_start_episodes: int = 20
     out: Path = Path("docs/bingrasp_run/dgql_seed0")
     set: list[str] = field(default_factory=list)
+    checkpoint_minutes: float = 5.0
+    resume: bool = False
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -59,7 +66,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
     defaults = Args()
     parser.add_argument("--env-id", default=defaults.env_id, help="a ...Replay-v0 id with an entry in qtopt.yml")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the model and the envs")
-    parser.add_argument("--minutes", type=float, default=defaults.minutes, help="wall-clock budget of the training")
+    parser.add_argument(
+        "--minutes", type=float, default=defaults.minutes,
+        help="wall-clock budget of the training (all sittings together when resumed)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--checkpoint-minutes", type=float, default=defaults.checkpoint_minutes,
+        help="wall minutes between checkpoints (model, statistics, replay buffer)",
+    )  # fmt: skip
+    parser.add_argument("--resume", action="store_true", help="continue the run at --out from its checkpoint")
     parser.add_argument(
         "--true-start-every", type=int, default=defaults.true_start_every,
         help="policy steps between true-start evaluations on the held-out scenes",
@@ -106,33 +121,71 @@ def true_start_success(model: QTOpt, env: Any, seeds: list[int]) -> tuple[float,
     return float(np.mean(successes)), steps
 
 
-class RunRecorder(BaseCallback):
-    """Writes the curriculum's records and true-start evaluations as they come; stops at the wall budget."""
+def _replace_atomically(path: Path, write: Any) -> None:
+    """``write(tmp)`` then rename over ``path``: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.stem}.tmp{''.join(path.suffixes[-1:])}")
+    write(tmp)
+    os.replace(tmp, path)
 
-    def __init__(self, curriculum: CurriculumCallback, args: Args, settings: dict[str, Any]) -> None:
+
+#: Settings that may differ between the sittings of one run.
+RESUMABLE_SETTINGS = ("minutes",)
+
+
+class RunRecorder(BaseCallback):
+    """Writes the curriculum's records and true-start evaluations as they come, checkpoints, stops at the budget.
+
+    ``previous``: the JSON of the run being resumed (its records up to the checkpoint are kept and
+    its counts carried on), or ``None``.
+    """
+
+    def __init__(
+        self, curriculum: CurriculumCallback, args: Args, settings: dict[str, Any],
+        previous: dict[str, Any] | None = None,
+    ) -> None:  # fmt: skip
         super().__init__()
         self.curriculum, self.args, self.settings = curriculum, args, settings
         self.start = time.perf_counter()
-        self.records: list[dict[str, Any]] = []
-        self.true_start: list[dict[str, Any]] = []
-        self.true_start_steps = 0
+        checkpoint = (previous or {}).get("checkpoint", {})
+        self.offset = {key: int(checkpoint.get(key, 0)) for key in ("replay_steps", "eval_steps", "restored_starts")}
+        self.wall_offset = float(checkpoint.get("wall_s", 0.0))
+        kept = previous or {}
+        self.records: list[dict[str, Any]] = list(kept.get("curriculum", []))[: checkpoint.get("records", 0)]
+        self.true_start: list[dict[str, Any]] = list(kept.get("true_start", []))[: checkpoint.get("true_start", 0)]
+        self.true_start_steps = int(checkpoint.get("true_start_eval_steps", 0))
+        self.resumes: list[dict[str, Any]] = list((previous or {}).get("resumes", []))
         self.seeds = [HELD_OUT_SEED_START + i for i in range(args.true_start_episodes)]
         import gymnasium as gym
 
         self.eval_env = gym.make("DGQL/BinGraspState-v0")
-        self._next_true_start = 0
+        self._next_true_start = self.true_start[-1]["policy_steps"] + args.true_start_every if self.true_start else 0
+        self._history_seen = 0
+        self._last_checkpoint = self.wall_offset
+
+    def wall(self) -> float:
+        return self.wall_offset + time.perf_counter() - self.start
+
+    def replay_steps(self) -> int:
+        return self.offset["replay_steps"] + self.curriculum.replay_steps()
+
+    def eval_steps(self) -> int:
+        return self.offset["eval_steps"] + self.curriculum.eval_steps
+
+    def restored_starts(self) -> int:
+        return self.offset["restored_starts"] + self.curriculum.restored_starts()
 
     def _env_steps(self) -> int:
-        return self.num_timesteps + self.curriculum.replay_steps() + self.curriculum.eval_steps
+        return self.num_timesteps + self.replay_steps() + self.eval_steps()
 
     def _on_step(self) -> bool:
-        wall = time.perf_counter() - self.start
+        wall = self.wall()
         changed = False
-        while len(self.records) < len(self.curriculum.history):
-            record = self.curriculum.history[len(self.records)]
-            self.records.append(
-                {**asdict(record), "wall_s": round(wall, 1), "restored_starts": self.curriculum.restored_starts()}
-            )
+        while self._history_seen < len(self.curriculum.history):
+            record = asdict(self.curriculum.history[self._history_seen])
+            self._history_seen += 1
+            record["replay_steps"] += self.offset["replay_steps"]
+            record["eval_steps"] += self.offset["eval_steps"]
+            self.records.append({**record, "wall_s": round(wall, 1), "restored_starts": self.restored_starts()})
             changed = True
         if self.num_timesteps >= self._next_true_start:
             self._next_true_start += self.args.true_start_every
@@ -143,27 +196,66 @@ class RunRecorder(BaseCallback):
                  "success": success, "stage": self.curriculum.stage}
             )  # fmt: skip
             changed = True
-        if changed:
-            self.save(wall)
+        if wall - self._last_checkpoint >= 60 * self.args.checkpoint_minutes:
+            self.checkpoint()
+        elif changed:
+            self.save()
         return wall < 60 * self.args.minutes
 
-    def save(self, wall: float) -> None:
-        write_json_atomically(
-            self.args.out.with_suffix(".json"),
-            {
-                "settings": self.settings,
-                "wall_s": round(wall, 1),
-                "policy_steps": self.num_timesteps,
-                "replay_steps": self.curriculum.replay_steps(),
-                "eval_steps": self.curriculum.eval_steps,
-                "restored_starts": self.curriculum.restored_starts(),
-                "true_start_eval_steps": self.true_start_steps,
-                "stage": self.curriculum.stage,
-                "num_stages": self.curriculum.num_stages,
-                "curriculum": self.records,
-                "true_start": self.true_start,
-            },
+    def summary(self) -> dict[str, Any]:
+        return {
+            "settings": self.settings,
+            "wall_s": round(self.wall(), 1),
+            "policy_steps": self.num_timesteps,
+            "replay_steps": self.replay_steps(),
+            "eval_steps": self.eval_steps(),
+            "restored_starts": self.restored_starts(),
+            "true_start_eval_steps": self.true_start_steps,
+            "stage": self.curriculum.stage,
+            "num_stages": self.curriculum.num_stages,
+            "curriculum": self.records,
+            "true_start": self.true_start,
+            "resumes": self.resumes,
+        }
+
+    def save(self, checkpoint: dict[str, Any] | None = None) -> None:
+        path = self.args.out.with_suffix(".json")
+        if checkpoint is None and path.is_file():  # keep the last checkpoint's block
+            checkpoint = json.loads(path.read_text()).get("checkpoint")
+        write_json_atomically(path, {**self.summary(), **({"checkpoint": checkpoint} if checkpoint else {})})
+
+    def checkpoint(self) -> None:
+        """Model, statistics and buffer (each written atomically), then the JSON that names their counts."""
+        out, model = self.args.out, self.model
+        _replace_atomically(out.with_suffix(".zip"), model.save)
+        vec_normalize = model.get_vec_normalize_env()
+        if vec_normalize is not None:
+            _replace_atomically(out.with_suffix(".vecnormalize.pkl"), lambda tmp: vec_normalize.save(str(tmp)))
+        _replace_atomically(out.with_suffix(".buffer.pkl"), model.save_replay_buffer)  # type: ignore[attr-defined]
+        wall = self.wall()
+        self._last_checkpoint = wall
+        self.save({
+            "policy_steps": self.num_timesteps, "replay_steps": self.replay_steps(), "eval_steps": self.eval_steps(),
+            "restored_starts": self.restored_starts(), "true_start_eval_steps": self.true_start_steps,
+            "wall_s": round(wall, 1), "records": len(self.records), "true_start": len(self.true_start),
+        })  # fmt: skip
+
+
+def resume_record(json_path: Path, settings: dict[str, Any]) -> dict[str, Any]:
+    """The JSON of the run to resume; raises unless it has a checkpoint and the same settings."""
+    if not json_path.is_file():
+        raise FileNotFoundError(f"--resume: there is no run at {json_path}")
+    previous: dict[str, Any] = json.loads(json_path.read_text())
+    if "checkpoint" not in previous:
+        raise ValueError(f"--resume: {json_path} has no checkpoint yet (it ended before its first)")
+    differ = sorted(key for key in {*settings, *previous["settings"]} - set(RESUMABLE_SETTINGS)
+                    if settings.get(key) != previous["settings"].get(key))  # fmt: skip
+    if differ:
+        raise ValueError(
+            f"--resume: {json_path} was run with other settings ({', '.join(differ)}): "
+            + "; ".join(f"{key}: {previous['settings'].get(key)!r} then, {settings.get(key)!r} now" for key in differ)
         )
+    return previous
 
 
 def build_callbacks(entry: dict[str, Any]) -> list[BaseCallback]:
@@ -212,10 +304,7 @@ def main(argv: list[str] | None = None) -> None:
         vec_env_cls=SubprocVecEnv if n_envs > 1 else None,
     )  # fmt: skip
     normalize = normalize_kwargs(entry)
-    vec_normalize = None if normalize is None else VecNormalize(env, **normalize)
-    env = vec_normalize or env
     kwargs = model_kwargs(entry, n_actions=int(np.prod(env.action_space.shape or ())))
-    model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
     callbacks = build_callbacks(entry)
     curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
     if len(curricula) != 1:
@@ -224,12 +313,39 @@ def main(argv: list[str] | None = None) -> None:
     settings = {"env_id": args.env_id, "seed": args.seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
                 "model": {k: str(v) for k, v in kwargs.items()}, "minutes": args.minutes,
                 "held_out_seeds": held_out, "overrides": args.set, "normalize": normalize}  # fmt: skip
-    recorder = RunRecorder(curricula[0], args, settings)
-    model.learn(int(entry["n_timesteps"]), callback=CallbackList([*callbacks, recorder]))
-    recorder.save(time.perf_counter() - recorder.start)
-    model.save(args.out.with_suffix(".zip"))  # for looking at its Q-values afterwards
-    if vec_normalize is not None:  # the statistics the model's inputs need (stage_probe reads them)
-        vec_normalize.save(str(args.out.with_suffix(".vecnormalize.pkl")))
+    json_path, previous = args.out.with_suffix(".json"), None
+    if args.resume:
+        previous = resume_record(json_path, settings)
+        if normalize is not None:
+            env = VecNormalize.load(str(args.out.with_suffix(".vecnormalize.pkl")), env)
+        model = QTOpt.load(args.out.with_suffix(".zip"), env=env, device="cpu")
+        if model.num_timesteps != previous["checkpoint"]["policy_steps"]:
+            raise ValueError(
+                f"{args.out.with_suffix('.zip')} holds {model.num_timesteps} policy steps but the checkpoint in "
+                f"{json_path} names {previous['checkpoint']['policy_steps']}: the files are of different checkpoints"
+            )
+        buffer = args.out.with_suffix(".buffer.pkl")
+        if buffer.is_file():
+            model.load_replay_buffer(buffer)
+        else:  # e.g. a fresh clone: the buffer is not committed; collect anew before learning again
+            model.learning_starts = model.num_timesteps + int(entry.get("learning_starts", 100))
+        previous["resumes"] = [*previous.get("resumes", []), {"policy_steps": model.num_timesteps,
+                               "wall_s": previous["checkpoint"]["wall_s"], "buffer": buffer.is_file()}]  # fmt: skip
+    else:
+        if json_path.is_file() and "checkpoint" in json.loads(json_path.read_text()):
+            raise FileExistsError(f"{json_path} is a run with a checkpoint: --resume it, or pick another --out")
+        if normalize is not None:
+            env = VecNormalize(env, **normalize)
+        model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
+    recorder = RunRecorder(curricula[0], args, settings, previous)
+    remaining = int(entry["n_timesteps"]) - model.num_timesteps
+    if remaining <= 0 or recorder.wall() >= 60 * args.minutes:
+        env.close()
+        print(f"{json_path}: the run has used its budget already ({model.num_timesteps} policy steps, "
+              f"{recorder.wall() / 60:.1f} of {args.minutes} minutes); nothing to do")  # fmt: skip
+        return
+    model.learn(remaining, callback=CallbackList([*callbacks, recorder]), reset_num_timesteps=not args.resume)
+    recorder.checkpoint()  # the model (for stage_probe and --resume), its statistics and its buffer
     env.close()
     plot(args.out)
     print(f"stage {curricula[0].stage} of {curricula[0].num_stages - 1}..0 after {model.num_timesteps} policy steps; "

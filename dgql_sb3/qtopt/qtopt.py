@@ -257,6 +257,7 @@ class QTOpt(OffPolicyAlgorithm):
                 if getattr(self, "exploration_mode", "uniform") == "one_dimension":
                     rows = np.flatnonzero(explore)
                     flat = batch.reshape(len(batch), -1)
+                    assert isinstance(self.action_space, spaces.Box)
                     low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
                     dims = np.random.randint(flat.shape[1], size=len(rows))  # noqa: NPY002
                     flat[rows, dims] = np.random.uniform(low[dims], high[dims])  # noqa: NPY002
