@@ -19,6 +19,9 @@ stand for (``"checkpoint"`` in the JSON). ``--resume`` continues a run from its 
 (a fresh clone) it goes on with an empty buffer and says so in the JSON (``"resumes"``). The plot
 (``<out>.png``: stage against wall time, true-start success against env steps) is drawn at the
 end. Env steps = policy + replayed + curriculum-evaluation steps.
+
+``python -m dgql_sb3.experiments.bingrasp_run table RUN.json ...`` prints a markdown table of runs
+(what each overrode, the policy steps at which each stage was passed, where it ended).
 """
 
 from __future__ import annotations
@@ -290,7 +293,34 @@ def plot(path: Path) -> None:
     fig.savefig(path.with_suffix(".png"), dpi=110)
 
 
+def stage_table(paths: list[Path]) -> str:
+    """A markdown table of runs: what each changed, the policy steps at which each stage was passed, how far it got."""
+    lines = ["| run | K | observations | overrides of qtopt.yml at the time | stages passed at policy steps "
+             "(stage: steps) | at the end | policy / replayed / eval steps | true-start success (last) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for path in paths:
+        run = json.loads(Path(path).read_text())
+        passed = [f"{r['evaluated_stage']}: {r['timesteps']:,}" for r in run["curriculum"]
+                  if r["stage"] < r["evaluated_stage"]]  # fmt: skip
+        overrides = ", ".join(o for o in run["settings"].get("overrides", []) if not o.startswith("normalize")) or "-"
+        inputs = "normalized" if run["settings"].get("normalize") else "raw"
+        last = run["true_start"][-1]["success"] if run["true_start"] else float("nan")
+        lines.append(
+            f"| {Path(path).stem} | {run['num_stages']} | {inputs} | {overrides} | {'; '.join(passed) or '-'} | stage "
+            f"{run['stage']} after {run['policy_steps']:,} steps, {run['wall_s'] / 60:.0f} min | "
+            f"{run['policy_steps']:,} / {run['replay_steps']:,} / {run['eval_steps']:,} | {last:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
+    if argv is None:
+        import sys
+
+        argv = sys.argv[1:]
+    if argv[:1] == ["table"]:  # python -m dgql_sb3.experiments.bingrasp_run table RUN.json ...
+        print(stage_table([Path(a) for a in argv[1:]]))
+        return
     args = parse_args(argv)
     th.set_num_threads(1)
     entry = apply_overrides(read_hyperparams("qtopt", args.env_id), args.set)
