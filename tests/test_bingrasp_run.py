@@ -35,7 +35,7 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     assert result["settings"]["normalize"] == {"norm_obs": True, "norm_reward": False, "gamma": entry["gamma"]}
     statistics = out.with_suffix(".vecnormalize.pkl")
     assert statistics.stat().st_size > 0
-    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1"])
+    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1", "--num-stages", "15"])
     printed = capsys.readouterr().out
     assert "Q(terminate)" in printed and "success: greedy" in printed
     probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0"), statistics)

@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stage", type=int, required=True, help="the curriculum stage to probe")
     parser.add_argument("--episodes", type=int, default=30, help="starts to average over (seeds 1000, 1001, ...)")
     parser.add_argument("--env-id", default="DGQL/BinGraspStateReplay-v0", help="the id the model was trained on")
+    parser.add_argument("--num-stages", type=int, default=None, help="K the model trained with (default: the YAML's)")
     parser.add_argument("--trace", type=int, default=0, help="also print this many greedy episodes step by step")
     parser.add_argument(
         "--vecnormalize", type=Path, default=None,
@@ -69,6 +70,8 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
+    if args.num_stages is not None:
+        kwargs["num_stages"] = args.num_stages
     env: gym.Env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
     statistics = args.vecnormalize or args.model.with_suffix(".vecnormalize.pkl")
     if args.vecnormalize is not None or statistics.is_file():
