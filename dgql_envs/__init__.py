@@ -73,12 +73,13 @@ gym.register(id="DGQL/Guided-v0", entry_point="dgql_envs.guide:make_guide_env", 
 # gridworlds work without the robot extra. The env counts its own time limit (the sparse reward is
 # given on the last step), hence no TimeLimit here; pass `time_limit=` to change it. The image and
 # state ids share dynamics and demo sets; `...Replay-v0` load demos/bingrasp_100.npz by default.
-from dgql_envs.bingrasp import BINGRASP_IDS, DEMO_ENV_ID  # noqa: E402  (no robosuite import)
+from dgql_envs.bingrasp import BINGRASP_IDS, DEMO_ENV_ID, REPLAY_DEFAULTS  # noqa: E402  (no robosuite import)
 
 for _env_id, (_observation, _shipped) in BINGRASP_IDS.items():
     _kwargs = {"env_cls": "dgql_envs.bingrasp.env:BinGraspEnv", "demo_env_id": DEMO_ENV_ID, "observation": _observation}
     gym.register(
-        _env_id, _ENTRY_POINT, kwargs={**_kwargs, "shipped_demos": _shipped} if _shipped else _kwargs,
+        _env_id, _ENTRY_POINT,
+        kwargs={**_kwargs, "shipped_demos": _shipped, **REPLAY_DEFAULTS} if _shipped else _kwargs,
         max_episode_steps=None,
     )  # fmt: skip
 

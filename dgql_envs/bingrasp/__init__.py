@@ -26,6 +26,14 @@ BINGRASP_IDS: dict[str, tuple[str, str | None]] = {
     "DGQL/BinGraspStateReplay-v0": ("state", "bingrasp_100.npz"),
 }
 
+#: The curriculum shape the ``...Replay-v0`` ids default to (``gym.make`` kwargs override them):
+#: K = 15 stages (the shipped demos have 20-28 steps, ~1.7 demo steps per stage; the gridworld rule
+#: |tau| + 1 would give 29, and K = 25 was no faster through the descent, docs/results.md 2c) and
+#: replay noise 0.05 (Gaussian, per action unit: 1.5 mm of grip motion per step), with which every
+#: stage from 14 to 8 has an open-loop plan that succeeds on >= 97% of starts
+#: (benchmarks/probe_bingrasp_stages.py).
+REPLAY_DEFAULTS: dict[str, Any] = {"num_stages": 15, "replay_noise": 0.05}
+
 
 def __getattr__(name: str) -> Any:
     if name == "BinGraspEnv":
