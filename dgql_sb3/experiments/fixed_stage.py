@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -31,7 +30,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401
 from dgql_sb3 import QTOpt
-from dgql_sb3.experiments.bingrasp_run import write_json_atomically
+from dgql_sb3.experiments.bingrasp_run import true_start_success, write_json_atomically
 from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
 
 ENV_ID = "DGQL/BinGraspStateReplay-v0"
@@ -61,18 +60,9 @@ class StageEvaluation(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.every == 0:
-            vec_normalize = self.model.get_vec_normalize_env()
-            successes = []
-            for i in range(self.episodes):
-                obs, info = self.eval_env.reset(seed=EVAL_SEED_START + i)
-                done = False
-                while not done:
-                    seen = obs if vec_normalize is None else vec_normalize.normalize_obs(obs)
-                    action, _ = self.model.predict(seen, deterministic=True)
-                    obs, _, terminated, truncated, info = self.eval_env.step(action)
-                    done = terminated or truncated
-                successes.append(float(info["is_success"]))
-            self.curve.append([self.num_timesteps, float(np.mean(successes))])
+            seeds = [EVAL_SEED_START + i for i in range(self.episodes)]
+            success, _ = true_start_success(self.model, self.eval_env, seeds)  # type: ignore[arg-type]
+            self.curve.append([self.num_timesteps, success])
         return True
 
 
