@@ -163,6 +163,7 @@ class RunRecorder(BaseCallback):
         self.eval_env = gym.make("DGQL/BinGraspState-v0")
         self._next_true_start = self.true_start[-1]["policy_steps"] + args.true_start_every if self.true_start else 0
         self._history_seen = 0
+        self._checkpoint_block: dict[str, Any] | None = checkpoint or None
         self._last_checkpoint = self.wall_offset
 
     def wall(self) -> float:
@@ -223,8 +224,9 @@ class RunRecorder(BaseCallback):
 
     def save(self, checkpoint: dict[str, Any] | None = None) -> None:
         path = self.args.out.with_suffix(".json")
-        if checkpoint is None and path.is_file():  # keep the last checkpoint's block
-            checkpoint = json.loads(path.read_text()).get("checkpoint")
+        if checkpoint is None:  # keep the last checkpoint's block
+            checkpoint = self._checkpoint_block
+        self._checkpoint_block = checkpoint
         write_json_atomically(path, {**self.summary(), **({"checkpoint": checkpoint} if checkpoint else {})})
 
     def checkpoint(self) -> None:
