@@ -99,3 +99,13 @@ def test_a_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
     bingrasp_run.main([*first[2:], "--minutes", "0.3", "--resume"])
     last = json.loads(out.with_suffix(".json").read_text())
     assert last["resumes"][-1]["buffer"] is False and last["policy_steps"] > after["policy_steps"]
+
+
+def test_result_files_are_replaced_whole_and_readable_by_others(tmp_path):
+    path = tmp_path / "run.json"
+    bingrasp_run.write_json_atomically(path, {"policy_steps": 1})
+    assert path.stat().st_mode & 0o777 == 0o644
+    with pytest.raises(TypeError):
+        bingrasp_run.write_json_atomically(path, {"policy_steps": object()})  # not JSON: fails mid-write
+    assert json.loads(path.read_text()) == {"policy_steps": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]  # no temporary file left behind
