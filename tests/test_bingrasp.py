@@ -24,7 +24,7 @@ from dgql_envs.replay import replay_length  # noqa: E402
 
 pytestmark = pytest.mark.robot
 
-SHIPPED = ("bingrasp_100.npz", "bingrasp_1000.npz")
+SHIPPED = ("bingrasp_100.npz", "bingrasp_200.npz", "bingrasp_1000.npz", "bingrasp_2000.npz")
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +189,25 @@ def test_shipped_demo_sets_are_sound(name, state_env):
     assert demo_set.demos[0].observations is None and demo_set.demos[0].initial_state is not None
     assert demo_set.dynamics_version == state_env.dynamics_version == "bingrasp-weld-1"
     assert demo_set.env_kwargs["arm_drive"] == "weld"
+
+
+def test_the_model_fingerprint_is_the_same_before_and_after_a_reset():
+    env = BinGraspEnv(observation="state")  # a fresh env: the module's state_env may have been reset
+    before = model_fingerprint(env)
+    env.reset(seed=3)
+    assert model_fingerprint(env) == before == load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).extras["model_sha256"]
+    env.close()
+
+
+def test_shipped_demo_sets_are_prefixes_of_each_other():
+    """Every set is the expert's successes on scenes 0, 1, 2, ...: a smaller set is the larger's first demos."""
+    sets = [load_demos(dgql_envs.shipped_demos(name)) for name in SHIPPED]
+    for small, large in zip(sets, sets[1:]):
+        assert len(small) < len(large)
+        for a, b in zip(small.demos, large.demos[: len(small)]):
+            assert a.reset_seed == b.reset_seed
+            np.testing.assert_array_equal(a.actions, b.actions)
+            np.testing.assert_array_equal(a.initial_state, b.initial_state)
 
 
 @pytest.mark.parametrize("name", SHIPPED)

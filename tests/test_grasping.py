@@ -37,15 +37,18 @@ def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "15 jobs: 0 finished (skipped), 15 to run" in result.stdout
+    assert "22 jobs: 0 finished (skipped), 22 to run" in result.stdout
     return out
 
 
 def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> None:
     names = sorted(path.stem for path in (suite / "jobs").glob("*.json"))
-    assert names == sorted(job.name for job in grasping.suite_jobs(grasping.METHODS, grasping.CONDITIONS, 1))
+    assert names == sorted(job.name for job in grasping.suite_jobs(grasping.METHODS, QUICK.conditions, 1))
+    assert not any("demos20000" in name for name in names)  # recorded on demand: the paper preset only
     report = (suite / "grasping.md").read_text()
-    for row in ("| dgql | demos100 |", "| qtopt | scenes100 |", "| guide | demos1000 |", "| sac | demos100 |"):
+    rows = ("| dgql | demos100 |", "| qtopt | scenes100 |", "| guide | demos200 |", "| awac | demos2000 |",
+            "| sac | demos100 |")  # fmt: skip
+    for row in rows:
         assert row in report
     assert "not reached" in report  # no method grasps with a 400-step budget and an 8-unit net
     assert (suite / "grasping.png").stat().st_size > 20_000
@@ -53,7 +56,7 @@ def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> N
 
 def test_grasping_json_has_the_issue_schema(suite: Path) -> None:
     data = json.loads((suite / "grasping.json").read_text())
-    assert len(data["runs"]) == 15 and data["preset"]["name"] == "quick"
+    assert len(data["runs"]) == 22 and data["preset"]["name"] == "quick"
     for run in data["runs"]:
         assert set(grasping.RUN_KEYS) <= set(run)
         assert run["method"] in grasping.METHODS and run["condition"] in grasping.CONDITIONS
@@ -89,8 +92,8 @@ def test_rerunning_skips_finished_jobs_and_refuses_another_presets_files(suite: 
     path = suite / "jobs" / "dgql__demos100__seed0.json"
     before = path.read_text()
     runs = grasping.main(["--quick", "--seeds", "1", "--no-progress", "--out", str(suite)])
-    assert "15 jobs: 15 finished (skipped), 0 to run" in capsys.readouterr().out
-    assert path.read_text() == before and len(runs) == 15
+    assert "22 jobs: 22 finished (skipped), 0 to run" in capsys.readouterr().out
+    assert path.read_text() == before and len(runs) == 22
     with pytest.raises(ValueError, match="use another --out"):
         grasping.main(["--quick", "--budget", "500", "--methods", "dgql", "--seeds", "1", "--out", str(suite)])
 
@@ -129,7 +132,7 @@ def test_held_out_scenes_are_no_demo_scenes() -> None:
     for preset in grasping.PRESETS.values():
         seeds = grasping.held_out_seeds(preset)
         assert len(seeds) == preset.true_start_episodes and min(seeds) >= 1_000_000
-        for name in ("bingrasp_100.npz", "bingrasp_1000.npz"):
+        for name in ("bingrasp_100.npz", "bingrasp_200.npz", "bingrasp_1000.npz", "bingrasp_2000.npz"):
             demo_seeds = {demo.reset_seed for demo in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}
             assert not demo_seeds & set(seeds)
 
@@ -161,3 +164,21 @@ def test_a_failing_job_loses_only_itself_and_the_rerun_runs_only_it(tmp_path: Pa
     grasping.main(command)
     assert "2 jobs: 1 finished (skipped), 1 to run" in capsys.readouterr().out
     assert len(list((tmp_path / "jobs").glob("*.json"))) == 2
+
+
+def test_an_unshipped_demo_set_is_recorded_once_and_its_scenes_checked(tmp_path: Path, monkeypatch, capsys) -> None:
+    # The paper preset's 20,000-demo set is recorded by the scripted expert on demand; here a 2-demo
+    # stand-in for it (a real recording, cut short) under the same condition.
+    monkeypatch.setitem(grasping.DEMO_FILES, "demos20000", "bingrasp_2.npz")
+    with pytest.raises(FileNotFoundError, match="bingrasp_2.npz .condition demos20000. is not shipped"):
+        grasping.full_demo_path("demos20000", tmp_path)
+    path = grasping.record_missing_demo_set("demos20000", tmp_path)
+    assert path == tmp_path / "bingrasp_2.npz" and "recording 2 scripted-expert demos" in capsys.readouterr().out
+    demo_set = dgql_envs.load_demos(path)
+    shipped = dgql_envs.load_demos(dgql_envs.shipped_demos("bingrasp_100.npz"))
+    assert [d.reset_seed for d in demo_set.demos] == [d.reset_seed for d in shipped.demos[:2]]  # a prefix
+    stamp = path.stat().st_mtime_ns
+    assert grasping.record_missing_demo_set("demos20000", tmp_path) == path and path.stat().st_mtime_ns == stamp
+    assert grasping.held_out_seeds(QUICK, [path])[0] == 1_000_000
+    with pytest.raises(SystemExit, match="preset cpu has no condition .'demos20000'."):
+        grasping.main(["--conditions", "demos20000", "--out", str(tmp_path)])

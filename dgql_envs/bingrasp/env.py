@@ -207,6 +207,9 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         self.dynamics_version = DYNAMICS_VERSIONS[arm_drive]
 
         self.task = BinGraspTask()
+        # robosuite hides its visualization sites (negative alpha) at every reset; hide them now, so
+        # the model (and its fingerprint, which demo sets store) is the same before the first reset.
+        self.task.visualize(vis_settings={vis: False for vis in self.task._visualizations})
         self._sim = self.task.sim
         self._model = self.task.sim.model._model
         self._data = self.task.sim.data._data

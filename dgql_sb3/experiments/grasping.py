@@ -22,7 +22,10 @@ Methods (hyperparameters read from ``hyperparams/<algo>.yml``, not copied):
 
 Conditions: ``demos100`` (Figure 2b; 2a is read from its DGQL jobs), ``demos1000`` (2d),
 ``scenes100`` (2c: the baselines reset only to the 100 demo scenes, ``curriculum_stage=0`` of the
-replay id), and the guide at both demo sets (Figure 5; the paper's 200 and 2000 demos are not shipped).
+replay id); Figure 5: the guide at 100 demos (beside DGQL in 2b), then the guide against the
+offline-online methods (BC, CQL, AWAC) at 200 and 2,000 demos (``demos200``, ``demos2000``, shipped
+sets) and, in the paper preset, 20,000 (``demos20000``: not shipped, recorded by the scripted expert
+into ``<out>/jobs/.demos/`` before the first job that needs it).
 
 Budget and accounting: one env-step budget for every method, where env steps = policy steps +
 replayed (or guide) steps + curriculum-evaluation steps; each is recorded apart, with the offline
@@ -69,16 +72,23 @@ from dgql_sb3.experiments.bingrasp_run import (
 from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
-CONDITIONS = ("demos100", "demos1000", "scenes100")
+CONDITIONS = ("demos100", "demos1000", "scenes100", "demos200", "demos2000", "demos20000")
+#: Figure 5's offline-online comparison: the BC guide against the methods that learn from demos directly.
+FIGURE5_METHODS = ("guide", "bc", "cql", "awac")
 #: Which methods run in which condition, in the issue's order (2b and 2a, 2d, 2c, then Figure 5).
 SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("demos100", ("dgql", "qtopt", "bc", "cql", "awac", "sac")),
     ("demos1000", ("dgql", "bc", "cql", "awac")),
     ("scenes100", ("qtopt", "cql", "awac")),
     ("demos100", ("guide",)),
-    ("demos1000", ("guide",)),
+    ("demos200", FIGURE5_METHODS),
+    ("demos2000", FIGURE5_METHODS),
+    ("demos20000", FIGURE5_METHODS),
 )
-DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz"}
+#: Scripted-expert demo sets from scene seeds 0, 1, 2, ...: each is a prefix of the larger ones.
+DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz",
+              "demos200": "bingrasp_200.npz", "demos2000": "bingrasp_2000.npz",
+              "demos20000": "bingrasp_20000.npz"}  # fmt: skip
 #: The keys every run of grasping.json has (the issue's schema); job files add accounting extras.
 RUN_KEYS = ("method", "condition", "demos", "seed", "env_steps", "policy_steps", "replay_steps", "eval_steps",
             "final_success", "curve")  # fmt: skip
@@ -104,15 +114,17 @@ class Preset:
     offline_steps: int | None = None  # AWAC's offline steps and BC's gradient steps
     curriculum_eval_freq: int | None = None
     curriculum_eval_episodes: int | None = None
+    #: The conditions the preset runs (the 20,000-demo set is recorded on demand: the paper preset only).
+    conditions: tuple[str, ...] = tuple(c for c in CONDITIONS if c != "demos20000")
 
 
 PRESETS = {
-    # State observations, sized for ~8 CPU-hours with 3 seeds on the 2-core machine (docs/grasping/README.md).
+    # State observations, sized for ~8.5 CPU-hours with 3 seeds (estimate) on the 2-core machine (docs/grasping/README.md).
     "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=60_000,
                   true_start_every=5_000, true_start_episodes=20),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
     "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
-                    true_start_every=20_000, true_start_episodes=50, device="auto"),
+                    true_start_every=20_000, true_start_episodes=50, device="auto", conditions=CONDITIONS),
     # Tiny budgets and nets: the suite end to end in a test.
     "quick": Preset("quick", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400,
                     true_start_every=200, true_start_episodes=1, demo_limit=4, net_arch=(8,), batch_size=16,
@@ -138,7 +150,7 @@ class Args:
     quick: bool = False
     seeds: int = 3
     methods: tuple[str, ...] = METHODS
-    conditions: tuple[str, ...] = CONDITIONS
+    conditions: tuple[str, ...] | None = None  # None: every condition of the preset
     budget: int | None = None
     workers: int = 1
     ray_address: str | None = None
@@ -154,7 +166,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--preset",
         choices=("cpu", "paper"),
         default=defaults.preset,
-        help="cpu: state ids, MLP heads, 60,000 env steps per job, ~7 CPU-hours for 3 seeds; "
+        help="cpu: state ids, MLP heads, 60,000 env steps per job, ~8.5 CPU-hours for 3 seeds; "
         "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
@@ -166,8 +178,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--conditions",
         nargs="+",
         choices=CONDITIONS,
-        default=list(defaults.conditions),
-        help="run only these conditions",
+        default=None,
+        help="run only these conditions (default: all of the preset's; demos20000: paper preset only)",
     )
     parser.add_argument(
         "--budget",
@@ -205,7 +217,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         help="rebuild grasping.json/.md/.png from the job files without running jobs",
     )
     parsed = vars(parser.parse_args(argv))
-    args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": tuple(parsed["conditions"])})
+    conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
+    args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions})
     if args.quick and args.out is None:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
@@ -220,20 +233,47 @@ def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int) ->
             for seed in range(seeds) for method in block if method in methods]  # fmt: skip
 
 
-def held_out_seeds(preset: Preset) -> list[int]:
-    """The true-start scenes; raises if any of them is a scene of a shipped demo."""
+def held_out_seeds(preset: Preset, extra_sets: Iterable[Path] = ()) -> list[int]:
+    """The true-start scenes; raises if any of them is a scene of a shipped demo (or of ``extra_sets``)."""
     seeds = [HELD_OUT_SEED_START + i for i in range(preset.true_start_episodes)]
-    demo_seeds = {d.reset_seed for name in set(DEMO_FILES.values())
-                  for d in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}  # fmt: skip
+    shipped = [dgql_envs.shipped_demos(name) for name in sorted(set(DEMO_FILES.values())) if is_shipped(name)]
+    demo_seeds = {d.reset_seed for path in [*shipped, *extra_sets] for d in dgql_envs.load_demos(path).demos}
     shared = demo_seeds.intersection(seeds)
     if shared:
         raise ValueError(f"held-out scene seeds {sorted(shared)[:5]} are demo scenes; move HELD_OUT_SEED_START")
     return seeds
 
 
+def is_shipped(name: str) -> bool:
+    return (Path(dgql_envs.DEMOS_DIR) / name).is_file()
+
+
+def full_demo_path(condition: str, cache: Path) -> Path:
+    """The whole demo set of a condition: shipped, or recorded into ``cache`` by :func:`record_missing_demo_set`."""
+    name = DEMO_FILES[condition]
+    if is_shipped(name):
+        return Path(dgql_envs.shipped_demos(name))
+    path = cache / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{name} (condition {condition}) is not shipped and not recorded in {cache}")
+    return path
+
+
+def record_missing_demo_set(condition: str, cache: Path) -> Path:
+    """Record an unshipped set (scene seeds 0, 1, ...: the shipped sets are its prefixes) once, atomically."""
+    name = DEMO_FILES[condition]
+    if is_shipped(name) or (cache / name).is_file():
+        return full_demo_path(condition, cache)
+    from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
+
+    episodes = int(name.removeprefix("bingrasp_").removesuffix(".npz"))
+    print(f"{condition}: recording {episodes:,} scripted-expert demos into {cache / name} (once)", flush=True)
+    return Path(record_demo_set(episodes, seed=0).save(cache / name))
+
+
 def demo_path(preset: Preset, condition: str, cache: Path) -> Path:
     """The demo set of a condition; with ``demo_limit``, its first demos saved under ``cache``."""
-    shipped = Path(dgql_envs.shipped_demos(DEMO_FILES[condition]))
+    shipped = full_demo_path(condition, cache)
     if preset.demo_limit is None:
         return shipped
     path = cache / f"first{preset.demo_limit}_{shipped.name}"
@@ -523,12 +563,12 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels: list[tuple[str, str, tuple[str, ...]]] = [
-        ("2b: 100 demos", "demos100", ("dgql", "qtopt", "bc", "cql", "awac", "sac")),
-        ("2c: baselines from the 100 demo scenes", "scenes100", ("qtopt", "cql", "awac")),
-        ("2d: 1000 demos", "demos1000", ("dgql", "bc", "cql", "awac")),
-        ("5: BC guide (JSRL) vs DGQL and offline-online", "demos100", ("guide", "dgql", "cql", "awac")),
-        ("5: the same at 1000 demos", "demos1000", ("guide", "dgql", "cql", "awac")),
+    panels: list[tuple[str, tuple[str, ...], tuple[str, ...]]] = [
+        ("2b: 100 demos (and the BC guide)", ("demos100",), ("dgql", "qtopt", "bc", "cql", "awac", "sac", "guide")),
+        ("2c: baselines from the 100 demo scenes", ("scenes100",), ("qtopt", "cql", "awac")),
+        ("2d: 1000 demos", ("demos1000",), ("dgql", "bc", "cql", "awac")),
+        ("5a: BC guide (JSRL) vs offline-online, 200 demos", ("demos200",), FIGURE5_METHODS),
+        ("5b: the same with more demos", ("demos2000", "demos20000"), FIGURE5_METHODS),
     ]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
     grid = np.linspace(0, preset.budget, 200)
@@ -550,14 +590,17 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
             stage_axis.set(ylabel="curriculum stage (median)", ylim=(-0.5, None))
             stage_axis.legend(fontsize=8, loc="lower right")
     first.set(title="2a: DGQL, 100 demos")
-    for axis, (title, condition, methods) in zip(axes.flat[1:], panels, strict=False):
-        for method in methods:
-            group = [r for r in runs if r["method"] == method and r["condition"] == condition]
-            if not group:
-                continue
-            median, low, high = _band([r["curve"] for r in group], grid)
-            axis.plot(grid, median, color=colors[method], label=f"{method} ({len(group)} seeds)")
-            axis.fill_between(grid, low, high, color=colors[method], alpha=0.15)
+    for axis, (title, conditions, methods) in zip(axes.flat[1:], panels, strict=False):
+        for condition, linestyle in zip(conditions, ("-", "--"), strict=False):
+            for method in methods:
+                group = [r for r in runs if r["method"] == method and r["condition"] == condition]
+                if not group:
+                    continue
+                median, low, high = _band([r["curve"] for r in group], grid)
+                label = method if len(conditions) == 1 else f"{method}, {group[0]['demos']:,} demos"
+                axis.plot(grid, median, color=colors[method], linestyle=linestyle,
+                          label=f"{label} ({len(group)} seeds)")  # fmt: skip
+                axis.fill_between(grid, low, high, color=colors[method], alpha=0.15)
         axis.set(title=title)
     for axis in axes.flat:
         axis.set(xlabel="env steps (policy + replay + curriculum eval)", ylabel="success", ylim=(-0.05, 1.05))
@@ -621,8 +664,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.budget is not None:
         preset = dataclasses.replace(preset, budget=args.budget)
     out = args.out or Path("docs/grasping" if preset.name == "cpu" else "docs/grasping/paper")
-    held_out_seeds(preset)  # fail before any job if the held-out scenes were demo scenes
-    jobs = [] if args.report_only else suite_jobs(args.methods, args.conditions, args.seeds)
+    conditions = preset.conditions if args.conditions is None else args.conditions
+    unknown = [c for c in conditions if c not in preset.conditions]
+    if unknown:
+        raise SystemExit(f"preset {preset.name} has no condition {unknown}; its conditions: {preset.conditions}")
+    jobs = [] if args.report_only else suite_jobs(args.methods, conditions, args.seeds)
+    cache = out / "jobs" / ".demos"
+    recorded = [record_missing_demo_set(c, cache) for c in sorted({job.condition for job in jobs})
+                if not is_shipped(DEMO_FILES[c])]  # fmt: skip
+    held_out_seeds(preset, recorded)  # fail before any job if the held-out scenes were demo scenes
     done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
     for job in done:  # refuse another preset's files, and jobs of other hyperparameters
         check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
