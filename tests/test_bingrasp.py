@@ -195,7 +195,8 @@ def test_the_model_fingerprint_is_the_same_before_and_after_a_reset():
     env = BinGraspEnv(observation="state")  # a fresh env: the module's state_env may have been reset
     before = model_fingerprint(env)
     env.reset(seed=3)
-    assert model_fingerprint(env) == before == load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).extras["model_sha256"]
+    recorded = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).extras["model_sha256"]
+    assert model_fingerprint(env) == before == recorded
     env.close()
 
 

@@ -119,7 +119,7 @@ class Preset:
 
 
 PRESETS = {
-    # State observations, sized for ~8.5 CPU-hours with 3 seeds (estimate) on the 2-core machine (docs/grasping/README.md).
+    # State observations, ~8.5 CPU-hours with 3 seeds (estimate) on the 2-core machine (docs/grasping/README.md).
     "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=60_000,
                   true_start_every=5_000, true_start_episodes=20),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
