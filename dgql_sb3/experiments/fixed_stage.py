@@ -7,6 +7,9 @@ setting switched off (raw state features) and once on (``VecNormalize`` of the o
 every ``--eval-every`` steps measures greedy success at that stage on ``--episodes`` fixed starts
 (seeds 5000+, start reuse off). Each finished (variant, seed) is written at once to ``--out``
 (JSON, atomically) and skipped when the command is run again; the table is printed at the end.
+``--set KEY=VALUE`` overrides a key of the entry as in ``bingrasp_run`` (``env_kwargs.num_stages=25``,
+``policy_kwargs="dict(net_arch=[64, 64], cem_samples=256)"``); a run is identified by its stage,
+inputs, seed, steps and overrides.
 
 It isolates the question "can QT-Opt learn what one stage asks?" from the curriculum: at stage 13
 of 15 the open-loop "lift once, then terminate" succeeds on 97% of starts
@@ -31,7 +34,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 import dgql_envs  # noqa: F401
 from dgql_sb3 import QTOpt
 from dgql_sb3.experiments.bingrasp_run import true_start_success, write_json_atomically
-from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
+from dgql_sb3.experiments.hyperparams import apply_overrides, model_kwargs, normalize_kwargs, read_hyperparams
 
 ENV_ID = "DGQL/BinGraspStateReplay-v0"
 VARIANTS = ("raw", "normalized")
@@ -46,6 +49,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS), help="which inputs")
     parser.add_argument("--eval-every", type=int, default=1000, help="policy steps between evaluations")
     parser.add_argument("--episodes", type=int, default=20, help="fixed starts per evaluation")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a key of the qtopt.yml entry (env_kwargs.KEY=VALUE for an env kwarg); repeatable",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("docs/bingrasp_run/fixed_stage.json"), help="results file")
     return parser.parse_args(argv)
 
@@ -68,7 +75,7 @@ class StageEvaluation(BaseCallback):
 
 def run(stage: int, variant: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     th.set_num_threads(1)
-    entry = read_hyperparams("qtopt", ENV_ID)
+    entry = apply_overrides(read_hyperparams("qtopt", ENV_ID), args.set)
     env_kwargs = {**entry.get("env_kwargs", {}), "curriculum_stage": stage}
     env = make_vec_env(ENV_ID, n_envs=1, seed=seed, env_kwargs=env_kwargs)
     normalize = normalize_kwargs(entry)
@@ -83,8 +90,10 @@ def run(stage: int, variant: str, seed: int, args: argparse.Namespace) -> dict[s
     model.learn(args.steps, callback=evaluation)
     env.close()
     eval_env.close()
-    return {"stage": stage, "variant": variant, "seed": seed, "steps": args.steps, "curve": evaluation.curve,
-            "wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
+    cem = [model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations]
+    return {"stage": stage, "variant": variant, "seed": seed, "steps": args.steps, "overrides": args.set,
+            "num_stages": eval_env.get_wrapper_attr("num_stages"), "cem": cem, "gamma": model.gamma,
+            "curve": evaluation.curve, "wall_s": round(time.perf_counter() - start, 1)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
@@ -92,16 +101,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     runs: list[dict[str, Any]] = json.loads(args.out.read_text())["runs"] if args.out.is_file() else []
     for seed in args.seeds:
         for variant in args.variants:
-            if any((r["stage"], r["variant"], r["seed"], r["steps"]) == (args.stage, variant, seed, args.steps)
-                   for r in runs):  # fmt: skip
+            key = (args.stage, variant, seed, args.steps, args.set)
+            if any((r["stage"], r["variant"], r["seed"], r["steps"], r.get("overrides", [])) == key for r in runs):
                 continue
             runs.append(run(args.stage, variant, seed, args))
             write_json_atomically(args.out, {"env_id": ENV_ID, "eval_seed_start": EVAL_SEED_START, "runs": runs})
-    print(f"| stage | inputs | seed | greedy success at the stage every {args.eval_every} policy steps |")
-    print("|---|---|---|---|")
-    for r in sorted(runs, key=lambda r: (r["stage"], r["variant"], r["seed"])):
+    print(f"| stage | inputs | overrides | seed | greedy success at the stage every {args.eval_every} policy steps |")
+    print("|---|---|---|---|---|")
+    for r in sorted(runs, key=lambda r: (r["stage"], r["variant"], r.get("overrides", []), r["seed"])):
         curve = " ".join(f"{success:.2f}" for _, success in r["curve"])
-        print(f"| {r['stage']} | {r['variant']} | {r['seed']} | {curve} |")
+        overrides = ", ".join(r.get("overrides", [])) or "-"
+        print(f"| {r['stage']} | {r['variant']} | {overrides} | {r['seed']} | {curve} |")
     return runs
 
 

@@ -12,7 +12,9 @@ reuse) at the stage on ``--episodes`` seeds and prints, averaged over those star
 It tells apart "the critic ranks the actions wrongly" from "the critic is right but CEM does not
 find its argmax" and from "the critic has not seen the transitions". ``--trace N`` also prints N
 greedy episodes step by step: gripper command (C closed / o open, T terminate), dz, finger opening
-and the highest object's height (the success line is 0.91 m).
+and the highest object's height (the success line is 0.91 m). ``--cem 256,16,3 ...`` measures the
+greedy success again on the same starts with other CEM settings (samples, elites, iterations): if
+it rises with a more thorough argmax, the critic knows better than the policy acts on it.
 """
 
 from __future__ import annotations
@@ -68,6 +70,10 @@ def main(argv: list[str] | None = None) -> None:
         "--vecnormalize", type=Path, default=None,
         help="VecNormalize statistics the model trained with (default: MODEL.vecnormalize.pkl when it exists)",
     )  # fmt: skip
+    parser.add_argument(
+        "--cem", nargs="+", type=_cem_setting, default=[], metavar="SAMPLES,ELITES,ITERATIONS",
+        help="also measure the greedy success with these CEM settings (the model's own: 64,6,2 by default)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
     if args.num_stages is not None:
@@ -94,19 +100,40 @@ def main(argv: list[str] | None = None) -> None:
         lifted, *_ = env.step(LIFT_CLOSED)
         rows["Q(terminate) after a lift"].append(q_first_head(model, lifted, TERMINATE))
         rows["success: lift, terminate"].append(float(env.step(TERMINATE)[1]))
-        obs, _ = env.reset(seed=1000 + i)
-        done, reward = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, step_reward, terminated, truncated, _ = env.step(action)
-            reward = float(step_reward)
-            done = terminated or truncated
-        rows["success: greedy"].append(reward)
+        rows["success: greedy"].append(greedy_success(model, env, 1000 + i))
     print(f"{args.model} at stage {args.stage} of {kwargs.get('num_stages')}, {args.episodes} starts:")
     for name, values in rows.items():
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
+    own = (model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations)
+    for setting in args.cem:
+        model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = setting
+        successes = [greedy_success(model, env, 1000 + i) for i in range(args.episodes)]
+        print(f"  success: greedy, CEM {setting} (model's {own})  {np.mean(successes):6.3f}")
+    model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = own
     for i in range(args.trace):
         print(f"greedy episode from seed {1000 + i}: {trace_episode(model, env, 1000 + i)}")
+
+
+def _cem_setting(text: str) -> tuple[int, int, int]:
+    """argparse type of ``SAMPLES,ELITES,ITERATIONS``."""
+    try:
+        samples, elites, iterations = (int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SAMPLES,ELITES,ITERATIONS (three integers), got {text!r}") from None
+    if not 1 <= elites <= samples or iterations < 1:
+        raise argparse.ArgumentTypeError(f"need 1 <= ELITES <= SAMPLES and ITERATIONS >= 1, got {text!r}")
+    return samples, elites, iterations
+
+
+def greedy_success(model: QTOpt, env: gym.Env, seed: int) -> float:
+    """The reward (1 on success) of one greedy episode from ``env.reset(seed=seed)``."""
+    obs, _ = env.reset(seed=seed)
+    done, reward = False, 0.0
+    while not done:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, step_reward, terminated, truncated, _ = env.step(action)
+        reward, done = float(step_reward), terminated or truncated
+    return reward
 
 
 def trace_episode(model: QTOpt, env: gym.Env, seed: int, max_steps: int = 20) -> str:
