@@ -117,3 +117,17 @@ def test_result_files_are_replaced_whole_and_readable_by_others(tmp_path):
         bingrasp_run.write_json_atomically(path, {"policy_steps": object()})  # not JSON: fails mid-write
     assert json.loads(path.read_text()) == {"policy_steps": 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]  # no temporary file left behind
+
+
+def test_sac_on_the_same_curriculum(tmp_path):
+    from stable_baselines3 import SAC
+
+    out = tmp_path / "sac"
+    bingrasp_run.main(["--algo", "sac", "--minutes", "0.1", "--true-start-every", "100", "--true-start-episodes", "1",
+                       "--set", "learning_starts=50", "--out", str(out)])  # fmt: skip
+    result = json.loads(out.with_suffix(".json").read_text())
+    entry = read_hyperparams("sac_dgql", "DGQL/BinGraspStateReplay-v0")
+    assert result["settings"]["algo"] == "sac" and result["settings"]["model"]["gamma"] == str(entry["gamma"])
+    assert result["policy_steps"] > 50 and result["true_start"] and result["stage"] == result["num_stages"] - 1
+    model = SAC.load(out.with_suffix(".zip"))
+    assert model.num_timesteps == result["checkpoint"]["policy_steps"]

@@ -20,6 +20,9 @@ stand for (``"checkpoint"`` in the JSON). ``--resume`` continues a run from its 
 (``<out>.png``: stage against wall time, true-start success against env steps) is drawn at the
 end. Env steps = policy + replayed + curriculum-evaluation steps.
 
+``--algo sac`` trains SB3's SAC on the same curriculum instead (``hyperparams/sac_dgql.yml``, the
+suite's "does DGQL need QT-Opt?" row), with the same records and checkpoints.
+
 ``python -m dgql_sb3.experiments.bingrasp_run table RUN.json ...`` prints a markdown table of runs
 (what each overrode, the policy steps at which each stage was passed, where it ended).
 """
@@ -38,6 +41,8 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
@@ -53,6 +58,7 @@ HELD_OUT_SEED_START = 1_000_000
 
 @dataclass
 class Args:
+    algo: str = "qtopt"
     env_id: str = "DGQL/BinGraspStateReplay-v0"
     seed: int = 0
     minutes: float = 45.0
@@ -64,10 +70,18 @@ class Args:
     resume: bool = False
 
 
+#: The learners a run can put on the curriculum: (hyperparameter file, class).
+ALGOS: dict[str, tuple[str, Any]] = {"qtopt": ("qtopt", QTOpt), "sac": ("sac_dgql", SAC)}
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = Args()
-    parser.add_argument("--env-id", default=defaults.env_id, help="a ...Replay-v0 id with an entry in qtopt.yml")
+    parser.add_argument(
+        "--algo", choices=sorted(ALGOS), default=defaults.algo,
+        help="the learner on the curriculum: qtopt (DGQL, qtopt.yml) or sac (SB3's SAC, sac_dgql.yml)",
+    )  # fmt: skip
+    parser.add_argument("--env-id", default=defaults.env_id, help="a ...Replay-v0 id with an entry in the algo's YAML")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the model and the envs")
     parser.add_argument(
         "--minutes", type=float, default=defaults.minutes,
@@ -88,7 +102,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )  # fmt: skip
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
-        help="override a key of the qtopt.yml entry (env_kwargs.KEY=VALUE for an env kwarg); repeatable",
+        help="override a key of the YAML entry (env_kwargs.KEY=VALUE for an env kwarg); repeatable",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, default=defaults.out, help="output prefix: writes <out>.json and <out>.png")
     return Args(**vars(parser.parse_args(argv)))
@@ -107,7 +121,7 @@ def write_json_atomically(path: Path, payload: dict[str, Any]) -> None:
         raise
 
 
-def true_start_success(model: QTOpt, env: Any, seeds: list[int]) -> tuple[float, int]:
+def true_start_success(model: BaseAlgorithm, env: Any, seeds: list[int]) -> tuple[float, int]:
     """Greedy success from the true start on the given scenes, and the env steps it took.
 
     ``env`` is a plain Gymnasium env; when the model trained behind ``VecNormalize``, its current
@@ -256,6 +270,7 @@ def resume_record(json_path: Path, settings: dict[str, Any]) -> dict[str, Any]:
     if not json_path.is_file():
         raise FileNotFoundError(f"--resume: there is no run at {json_path}")
     previous: dict[str, Any] = json.loads(json_path.read_text())
+    previous["settings"].setdefault("algo", "qtopt")  # runs recorded before --algo existed
     if "checkpoint" not in previous:
         raise ValueError(f"--resume: {json_path} has no checkpoint yet (it ended before its first)")
     differ = sorted(key for key in {*settings, *previous["settings"]} - set(RESUMABLE_SETTINGS)
@@ -330,7 +345,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     args = parse_args(argv)
     th.set_num_threads(1)
-    entry = apply_overrides(read_hyperparams("qtopt", args.env_id), args.set)
+    algo_file, algo_cls = ALGOS[args.algo]
+    entry = apply_overrides(read_hyperparams(algo_file, args.env_id), args.set)
     env_kwargs = dict(entry.get("env_kwargs", {}))
     n_envs = int(entry.get("n_envs", 1))
     demo_seeds = {d.reset_seed for name in ("bingrasp_100.npz", "bingrasp_1000.npz")
@@ -345,9 +361,9 @@ def main(argv: list[str] | None = None) -> None:
     callbacks = build_callbacks(entry)
     curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
     if len(curricula) != 1:
-        raise ValueError(f"{args.env_id}'s entry in qtopt.yml must name one CurriculumCallback")
+        raise ValueError(f"{args.env_id}'s entry in {algo_file}.yml must name one CurriculumCallback")
     held_out = [HELD_OUT_SEED_START, HELD_OUT_SEED_START + args.true_start_episodes - 1]
-    settings = {"env_id": args.env_id, "seed": args.seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
+    settings = {"algo": args.algo, "env_id": args.env_id, "seed": args.seed, "n_envs": n_envs, "env_kwargs": env_kwargs,
                 "model": {k: str(v) for k, v in kwargs.items()}, "minutes": args.minutes,
                 "held_out_seeds": held_out, "overrides": args.set, "normalize": normalize}  # fmt: skip
     json_path, previous = args.out.with_suffix(".json"), None
@@ -355,7 +371,7 @@ def main(argv: list[str] | None = None) -> None:
         previous = resume_record(json_path, settings)
         if normalize is not None:
             env = VecNormalize.load(str(args.out.with_suffix(".vecnormalize.pkl")), env)
-        model = QTOpt.load(args.out.with_suffix(".zip"), env=env, device="cpu")
+        model = algo_cls.load(args.out.with_suffix(".zip"), env=env, device="cpu")
         if model.num_timesteps != previous["checkpoint"]["policy_steps"]:
             raise ValueError(
                 f"{args.out.with_suffix('.zip')} holds {model.num_timesteps} policy steps but the checkpoint in "
@@ -373,7 +389,7 @@ def main(argv: list[str] | None = None) -> None:
             raise FileExistsError(f"{json_path} is a run with a checkpoint: --resume it, or pick another --out")
         if normalize is not None:
             env = VecNormalize(env, **normalize)
-        model = QTOpt(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
+        model = algo_cls(entry["policy"], env, seed=args.seed, device="cpu", **kwargs)
     recorder = RunRecorder(curricula[0], args, settings, previous)
     remaining = int(entry["n_timesteps"]) - model.num_timesteps
     if remaining <= 0 or recorder.wall() >= 60 * args.minutes:
