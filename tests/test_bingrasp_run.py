@@ -35,9 +35,14 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     assert result["settings"]["normalize"] == {"norm_obs": True, "norm_reward": False, "gamma": entry["gamma"]}
     statistics = out.with_suffix(".vecnormalize.pkl")
     assert statistics.stat().st_size > 0
-    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1", "--num-stages", "15"])
+    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1", "--num-stages", "15",
+                      "--cem", "16,4,2", "--held-out", "1"])  # fmt: skip
     printed = capsys.readouterr().out
     assert "Q(terminate)" in printed and "success: greedy" in printed
+    assert "success: greedy, CEM (16, 4, 2) (model's (64, 6, 2))" in printed
+    assert "true start, 1 held-out scenes, CEM (64, 6, 2)" in printed and "held-out scenes, CEM (16, 4, 2)" in printed
+    with pytest.raises(SystemExit):
+        stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--cem", "4,8,2"])  # more elites than samples
     probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0"), statistics)
     raw, _ = probe_env.env.reset(seed=0)
     seen, _ = probe_env.reset(seed=0)

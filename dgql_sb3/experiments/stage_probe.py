@@ -15,6 +15,9 @@ greedy episodes step by step: gripper command (C closed / o open, T terminate), 
 and the highest object's height (the success line is 0.91 m). ``--cem 256,16,3 ...`` measures the
 greedy success again on the same starts with other CEM settings (samples, elites, iterations): if
 it rises with a more thorough argmax, the critic knows better than the policy acts on it.
+``--held-out N`` also measures, for the model's CEM and each ``--cem`` setting, the greedy success
+from the true start (the plain id, no replay) on the N held-out scenes of ``bingrasp_run``
+(seeds 1,000,000, ...): next to the stage's starts (demo scenes), how far the policy generalizes.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401
 from dgql_sb3 import QTOpt
+from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import read_hyperparams
 
 TERMINATE = np.array([0, 0, 0, 0, 1, 1], dtype=np.float32)
@@ -74,6 +78,10 @@ def main(argv: list[str] | None = None) -> None:
         "--cem", nargs="+", type=_cem_setting, default=[], metavar="SAMPLES,ELITES,ITERATIONS",
         help="also measure the greedy success with these CEM settings (the model's own: 64,6,2 by default)",
     )  # fmt: skip
+    parser.add_argument(
+        "--held-out", type=int, default=0, metavar="N",
+        help="also measure greedy success from the true start on N held-out scenes (seeds 1,000,000+)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
     if args.num_stages is not None:
@@ -105,10 +113,21 @@ def main(argv: list[str] | None = None) -> None:
     for name, values in rows.items():
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
     own = (model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations)
-    for setting in args.cem:
+    held_out_env: gym.Env | None = None
+    if args.held_out > 0:
+        plain_id = args.env_id.replace("Replay-v0", "-v0")
+        held_out_env = gym.make(plain_id)
+        if args.vecnormalize is not None or statistics.is_file():
+            held_out_env = NormalizedObservations(held_out_env, statistics)
+    for setting in [own, *args.cem]:
         model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = setting
-        successes = [greedy_success(model, env, 1000 + i) for i in range(args.episodes)]
-        print(f"  success: greedy, CEM {setting} (model's {own})  {np.mean(successes):6.3f}")
+        if setting != own or setting in args.cem:
+            successes = [greedy_success(model, env, 1000 + i) for i in range(args.episodes)]
+            print(f"  success: greedy, CEM {setting} (model's {own})  {np.mean(successes):6.3f}")
+        if held_out_env is not None:
+            scenes = [HELD_OUT_SEED_START + i for i in range(args.held_out)]
+            successes = [greedy_success(model, held_out_env, seed) for seed in scenes]
+            print(f"  true start, {args.held_out} held-out scenes, CEM {setting}  {np.mean(successes):6.3f}")
     model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = own
     for i in range(args.trace):
         print(f"greedy episode from seed {1000 + i}: {trace_episode(model, env, 1000 + i)}")
