@@ -9,6 +9,7 @@ import pytest
 pytest.importorskip("dgql_envs.bingrasp._robosuite")
 
 import dgql_envs  # noqa: E402
+from dgql_envs.bingrasp.task import OBJECT_SPECS  # noqa: E402
 from dgql_sb3.experiments import bingrasp_run, stage_probe  # noqa: E402
 from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams  # noqa: E402
 
@@ -36,10 +37,12 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     statistics = out.with_suffix(".vecnormalize.pkl")
     assert statistics.stat().st_size > 0
     stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--episodes", "1", "--num-stages", "15",
-                      "--cem", "16,4,2", "--held-out", "1"])  # fmt: skip
+                      "--cem", "16,4,2", "--held-out", "1", "--by-object"])  # fmt: skip
     printed = capsys.readouterr().out
     assert "Q(terminate)" in printed and "success: greedy" in printed
     assert "success: greedy, CEM (16, 4, 2) (model's (64, 6, 2))" in printed
+    assert "by the object under the gripper" in printed  # one row for the one start's object follows
+    assert sum(f"    {spec.name} " in printed for spec in OBJECT_SPECS) == 1
     assert "true start, 1 held-out scenes, CEM (64, 6, 2)" in printed and "held-out scenes, CEM (16, 4, 2)" in printed
     with pytest.raises(SystemExit):
         stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--cem", "4,8,2"])  # more elites than samples

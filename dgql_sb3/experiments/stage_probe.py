@@ -18,6 +18,8 @@ it rises with a more thorough argmax, the critic knows better than the policy ac
 ``--held-out N`` also measures, for the model's CEM and each ``--cem`` setting, the greedy success
 from the true start (the plain id, no replay) on the N held-out scenes of ``bingrasp_run``
 (seeds 1,000,000, ...): next to the stage's starts (demo scenes), how far the policy generalizes.
+``--by-object`` splits Q(greedy) and the greedy success by the object nearest under the gripper at
+the start (at a descent stage: the one the demo is about to grasp).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401
+from dgql_envs.bingrasp.task import OBJECT_SPECS
 from dgql_sb3 import QTOpt
 from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import read_hyperparams
@@ -82,6 +85,10 @@ def main(argv: list[str] | None = None) -> None:
         "--held-out", type=int, default=0, metavar="N",
         help="also measure greedy success from the true start on N held-out scenes (seeds 1,000,000+)",
     )  # fmt: skip
+    parser.add_argument(
+        "--by-object", action="store_true",
+        help="also split Q(greedy) and greedy success by the object under the gripper",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
     if args.num_stages is not None:
@@ -95,8 +102,10 @@ def main(argv: list[str] | None = None) -> None:
         "Q(terminate)", "Q(lift closed)", "Q(greedy)", "greedy closes", "greedy terminates",
         "success: terminate", "success: lift, terminate", "success: greedy", "Q(terminate) after a lift",
     )}  # fmt: skip
+    target_objects: list[int] = []
     for i in range(args.episodes):
         obs, _ = env.reset(seed=1000 + i)
+        target_objects.append(object_under_gripper(env))
         greedy, _ = model.predict(obs, deterministic=True)
         rows["Q(terminate)"].append(q_first_head(model, obs, TERMINATE))
         rows["Q(lift closed)"].append(q_first_head(model, obs, LIFT_CLOSED))
@@ -112,6 +121,15 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.model} at stage {args.stage} of {kwargs.get('num_stages')}, {args.episodes} starts:")
     for name, values in rows.items():
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
+    if args.by_object:
+        print("  by the object under the gripper at the start: starts, Q(greedy), success: greedy")
+        targets = np.array(target_objects)
+        for index, spec in enumerate(OBJECT_SPECS):
+            chosen = targets == index
+            if chosen.any():
+                q = np.mean(np.array(rows["Q(greedy)"])[chosen])
+                success = np.mean(np.array(rows["success: greedy"])[chosen])
+                print(f"    {spec.name:12s} {int(chosen.sum()):4d}  {q:6.3f}  {success:6.3f}")
     own = (model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations)
     held_out_env: gym.Env | None = None
     if args.held_out > 0:
@@ -142,6 +160,14 @@ def _cem_setting(text: str) -> tuple[int, int, int]:
     if not 1 <= elites <= samples or iterations < 1:
         raise argparse.ArgumentTypeError(f"need 1 <= ELITES <= SAMPLES and ITERATIONS >= 1, got {text!r}")
     return samples, elites, iterations
+
+
+def object_under_gripper(env: gym.Env) -> int:
+    """Index (into ``OBJECT_SPECS``) of the object horizontally nearest to the grip point."""
+    base = env.unwrapped
+    grip = np.asarray(base.grip_position)  # type: ignore[attr-defined]
+    positions = base.task.object_positions()  # type: ignore[attr-defined]
+    return int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
 
 
 def greedy_success(model: QTOpt, env: gym.Env, seed: int) -> float:
