@@ -464,6 +464,11 @@ def _env_class(env_cls: type[gym.Env[Any, Any]] | str) -> type[gym.Env[Any, Any]
     return getattr(importlib.import_module(module_name), class_name)  # type: ignore[no-any-return]
 
 
+#: The kwargs of the registered ids that belong to the curriculum (the rest go to the env itself).
+CURRICULUM_KWARGS = ("demos", "shipped_demos", "curriculum_stage", "num_stages", "replay_noise",
+                     "max_replay_attempts", "start_pool_size", "fresh_replay_share")  # fmt: skip
+
+
 def make_curriculum_env(
     env_cls: type[gym.Env[Any, Any]] | str,
     demo_env_id: str,

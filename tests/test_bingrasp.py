@@ -200,6 +200,33 @@ def test_the_model_fingerprint_is_the_same_before_and_after_a_reset():
     env.close()
 
 
+def test_object_centric_features_describe_the_object_under_the_gripper(demos_100):
+    from dgql_envs.bingrasp.env import OBJECT_CENTRIC_SIZE
+    from dgql_envs.bingrasp.task import OBJECT_SPECS
+
+    env = BinGraspEnv(observation="state", object_centric=True)
+    plain = BinGraspEnv(observation="state")
+    assert env.observation_space.shape == (plain.observation_space.shape[0] + OBJECT_CENTRIC_SIZE,) == (63,)
+    obs, _ = env.reset(seed=4)
+    base, _ = plain.reset(seed=4)
+    np.testing.assert_array_equal(obs[:50], base)  # the same state, the block appended
+    grip, positions = env.grip_position, env.task.object_positions()
+    nearest = int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
+    block = obs[50:]
+    np.testing.assert_allclose(block[:3], positions[nearest] - grip, atol=1e-6)
+    spec = OBJECT_SPECS[nearest]
+    assert block[7:10].tolist() == [float(spec.kind == k) for k in ("box", "cylinder", "ball")]
+    np.testing.assert_allclose(block[10 : 10 + len(spec.size)], spec.size, rtol=1e-6)
+    assert env.observation_space.contains(env.step(np.zeros(6, np.float32))[0])
+    # Observations only: the demos replay under it, as the registered ids pass it through.
+    replay = gym.make("DGQL/BinGraspStateReplay-v0", object_centric=True, curriculum_stage=10)
+    assert replay.reset(seed=0)[0].shape == (63,)
+    with pytest.raises(ValueError, match="needs observation='state'"):
+        BinGraspEnv(observation="image", object_centric=True)
+    for closing in (env, plain, replay):
+        closing.close()
+
+
 def test_shipped_demo_sets_are_prefixes_of_each_other():
     """Every set is the expert's successes on scenes 0, 1, 2, ...: a smaller set is the larger's first demos."""
     sets = [load_demos(dgql_envs.shipped_demos(name)) for name in SHIPPED]

@@ -139,3 +139,16 @@ def test_sac_on_the_same_curriculum(tmp_path):
     assert result["policy_steps"] > 50 and result["true_start"] and result["stage"] == result["num_stages"] - 1
     model = SAC.load(out.with_suffix(".zip"))
     assert model.num_timesteps == result["checkpoint"]["policy_steps"]
+
+
+def test_env_kwargs_of_a_run_reach_its_true_start_and_its_stage_probe(tmp_path, capsys):
+    out = tmp_path / "centric"
+    bingrasp_run.main(["--minutes", "0.05", "--true-start-every", "10000", "--true-start-episodes", "1",
+                       "--set", "env_kwargs.object_centric=true", "--set", "env_kwargs.num_stages=20",
+                       "--out", str(out)])  # fmt: skip
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert result["true_start"] and result["num_stages"] == 20  # the 63-feature true-start env was built
+    # The probe rebuilds the run's env (object-centric features, K = 20) from MODEL.json.
+    stage_probe.main([str(out.with_suffix(".zip")), "--stage", "18", "--episodes", "1", "--held-out", "1"])
+    printed = capsys.readouterr().out
+    assert "at stage 18 of 20" in printed and "true start, 1 held-out scenes" in printed

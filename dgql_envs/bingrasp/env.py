@@ -60,6 +60,9 @@ _BAD_ACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _ROBOT_RGBA = np.array([0.92, 0.92, 0.92, 1.0])
 _GRIPPER_RGBA = np.array([0.25, 0.25, 0.28, 1.0])
 _OBSERVATIONS = ("image", "state")
+_SHAPES = ("box", "cylinder", "ball")
+#: Features ``object_centric=True`` appends: relative position, quaternion, shape one-hot, size.
+OBJECT_CENTRIC_SIZE = 3 + 4 + len(_SHAPES) + 3
 _RENDER_DETAILS = ("collision", "visual")
 
 
@@ -122,7 +125,12 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     ``observation="state"`` (``DGQL/BinGraspState-v0``): ``Box(-inf, inf, (50,), float32)``: grip
     point position (3), ``sin``/``cos`` of the gripper yaw (2), finger joint positions (2), the
     gripper command (1: 0 after a reset, then +1 closed / -1 open), then per object its position (3)
-    and quaternion ``w, x, y, z`` (4).
+    and quaternion ``w, x, y, z`` (4). ``object_centric=True`` appends 13 features of the object
+    horizontally nearest the grip point (the one a grasp from here would take): its position
+    relative to the grip point (3), its quaternion (4), its shape one-hot (box, cylinder, ball: 3)
+    and its size padded with zeros to 3 (robosuite's half-extents / radius, half-height / radius):
+    ``(63,)``. The per-object slots identify objects by name, so a skill learnt on one object does
+    not carry over to another; this block gives every grasp the same inputs.
 
     ## Starting State
     The arm at robosuite's Panda home pose (gaussian joint noise, std 0.02 rad) with the gripper
@@ -152,6 +160,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``image_size``: side of the square camera image in pixels (default 64).
     * ``render_detail``: ``"collision"`` or ``"visual"`` (see above).
     * ``time_limit``: steps per episode (default 100; the scripted expert needs about 40).
+    * ``object_centric``: state observations only: append the nearest object's block (see above).
     * ``render_mode``: ``"rgb_array"``: :meth:`render` returns the camera image at 256 px.
     * ``arm_drive``: ``"weld"`` (default): the grip target is a mocap body welded to the gripper;
       MuJoCo's constraint solver moves the hand, gravity compensation and a soft spring to the
@@ -174,7 +183,9 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     #: Constructor kwargs that do not change the dynamics: demos recorded with one value replay with any
     #: (replayed steps do not count towards ``time_limit``).
-    DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = ("observation", "image_size", "render_detail", "time_limit")
+    DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = (
+        "observation", "image_size", "render_detail", "time_limit", "object_centric",
+    )  # fmt: skip
     render_size: ClassVar[int] = 256
 
     def __init__(
@@ -185,9 +196,14 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         time_limit: int = DEFAULT_TIME_LIMIT,
         render_mode: str | None = None,
         arm_drive: str = "weld",
+        object_centric: bool = False,
     ) -> None:
         if observation not in _OBSERVATIONS:
             raise ValueError(f"observation must be one of {_OBSERVATIONS}, got {observation!r}")
+        if not isinstance(object_centric, (bool, np.bool_)):
+            raise ValueError(f"object_centric must be True or False, got {object_centric!r}")
+        if object_centric and observation != "state":
+            raise ValueError("object_centric=True adds state features: it needs observation='state'")
         if render_detail not in _RENDER_DETAILS:
             raise ValueError(f"render_detail must be one of {_RENDER_DETAILS}, got {render_detail!r}")
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 640:
@@ -199,6 +215,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.observation_type = observation
+        self.object_centric = bool(object_centric)
         self.image_size = int(image_size)
         self.render_detail = render_detail
         self.time_limit = int(time_limit)
@@ -236,7 +253,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         if observation == "image":
             self.observation_space = spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)
         else:
-            size = 8 + 7 * len(OBJECT_SPECS)
+            size = 8 + 7 * len(OBJECT_SPECS) + (OBJECT_CENTRIC_SIZE if object_centric else 0)
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
         self._renderers: dict[int, mujoco.Renderer] = {}
         self._scene_option = mujoco.MjvOption()
@@ -512,6 +529,13 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         for body_id in self.task.object_body_ids:
             parts.append(data.xpos[body_id])
             parts.append(data.xquat[body_id])
+        if self.object_centric:
+            grip = data.site_xpos[self._grip_site]
+            positions = data.xpos[self.task.object_body_ids]
+            nearest = int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
+            spec = OBJECT_SPECS[nearest]
+            parts += [positions[nearest] - grip, data.xquat[self.task.object_body_ids[nearest]],
+                      [float(spec.kind == kind) for kind in _SHAPES], (*spec.size, 0.0, 0.0)[:3]]  # fmt: skip
         return np.concatenate(parts).astype(np.float32)
 
     def _render_camera(self, size: int) -> np.ndarray:

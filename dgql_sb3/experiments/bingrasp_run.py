@@ -48,6 +48,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
 
 import dgql_envs
+from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
 from dgql_sb3.experiments.hyperparams import apply_overrides, model_kwargs, normalize_kwargs, read_hyperparams
@@ -179,7 +180,9 @@ class RunRecorder(BaseCallback):
         self.seeds = [HELD_OUT_SEED_START + i for i in range(args.true_start_episodes)]
         import gymnasium as gym
 
-        self.eval_env = gym.make("DGQL/BinGraspState-v0")
+        # The true start: the plain id of the run's env, with the run's env kwargs less the curriculum's.
+        base_kwargs = {k: v for k, v in settings["env_kwargs"].items() if k not in CURRICULUM_KWARGS}
+        self.eval_env = gym.make(args.env_id.replace("Replay-v0", "-v0"), **base_kwargs)
         self._next_true_start = self.true_start[-1]["policy_steps"] + args.true_start_every if self.true_start else 0
         self._history_seen = 0
         self._checkpoint_block: dict[str, Any] | None = checkpoint or None

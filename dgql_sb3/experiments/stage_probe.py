@@ -1,8 +1,9 @@
 """What a trained DGQL QT-Opt model believes at a BinGrasp curriculum stage: Q of a few fixed actions.
 
 ``python -m dgql_sb3.experiments.stage_probe MODEL.zip --stage 13`` resets
-``DGQL/BinGraspStateReplay-v0`` (the model's env settings from ``hyperparams/qtopt.yml``, no start
-reuse) at the stage on ``--episodes`` seeds and prints, averaged over those starts:
+``DGQL/BinGraspStateReplay-v0`` (the env settings of the model's run, ``MODEL.json`` of
+``bingrasp_run``, when it is there, else of ``hyperparams/qtopt.yml``; no start reuse) at the
+stage on ``--episodes`` seeds and prints, averaged over those starts:
 
 * Q (the first head) of: terminate now; one lift step with the gripper closed; the greedy (CEM) action;
 * which way the greedy action's gripper and terminate commands point;
@@ -25,6 +26,7 @@ the start (at a descent stage: the one the demo is about to grasp).
 from __future__ import annotations
 
 import argparse
+import json
 import pickle
 from pathlib import Path
 
@@ -35,6 +37,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401
 from dgql_envs.bingrasp.task import OBJECT_SPECS
+from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import QTOpt
 from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import read_hyperparams
@@ -90,7 +93,11 @@ def main(argv: list[str] | None = None) -> None:
         help="also split Q(greedy) and greedy success by the object under the gripper",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    kwargs = {**read_hyperparams("qtopt", args.env_id).get("env_kwargs", {}), "start_pool_size": 0}
+    # The run's env settings when the model has a bingrasp_run record beside it, else the YAML's.
+    record = args.model.with_suffix(".json")
+    run_kwargs = json.loads(record.read_text()).get("settings", {}).get("env_kwargs") if record.is_file() else None
+    yaml_kwargs = read_hyperparams("qtopt", args.env_id).get("env_kwargs", {})
+    kwargs = {**(yaml_kwargs if run_kwargs is None else run_kwargs), "start_pool_size": 0}
     if args.num_stages is not None:
         kwargs["num_stages"] = args.num_stages
     env: gym.Env = gym.make(args.env_id, **{**kwargs, "curriculum_stage": args.stage})
@@ -134,7 +141,7 @@ def main(argv: list[str] | None = None) -> None:
     held_out_env: gym.Env | None = None
     if args.held_out > 0:
         plain_id = args.env_id.replace("Replay-v0", "-v0")
-        held_out_env = gym.make(plain_id)
+        held_out_env = gym.make(plain_id, **{k: v for k, v in kwargs.items() if k not in CURRICULUM_KWARGS})
         if args.vecnormalize is not None or statistics.is_file():
             held_out_env = NormalizedObservations(held_out_env, statistics)
     for setting in [own, *args.cem]:
