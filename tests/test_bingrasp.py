@@ -80,7 +80,8 @@ def test_import_does_not_load_robosuite():
 
 def test_registered_ids():
     assert set(BINGRASP_IDS) <= set(gym.registry)
-    assert BinGraspEnv.DEMO_IGNORED_KWARGS == ("observation", "image_size", "render_detail", "time_limit")
+    ignored = ("observation", "image_size", "render_detail", "time_limit", "object_centric")  # observations only
+    assert BinGraspEnv.DEMO_IGNORED_KWARGS == ignored
     assert "arm_drive" not in BinGraspEnv.DEMO_IGNORED_KWARGS  # the drive is the dynamics
 
 
