@@ -516,6 +516,12 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         composite.reset()
 
     # -- observations -----------------------------------------------------------------------------
+    def nearest_object(self) -> int:
+        """Index (into ``OBJECT_SPECS``) of the object horizontally nearest to the grip point."""
+        grip = self._data.site_xpos[self._grip_site]
+        positions = self._data.xpos[self.task.object_body_ids]
+        return int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
+
     def state_vector(self) -> np.ndarray:
         """The low-dimensional observation (see the class docstring)."""
         data = self._data
@@ -530,11 +536,10 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             parts.append(data.xpos[body_id])
             parts.append(data.xquat[body_id])
         if self.object_centric:
-            grip = data.site_xpos[self._grip_site]
-            positions = data.xpos[self.task.object_body_ids]
-            nearest = int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
+            nearest = self.nearest_object()
             spec = OBJECT_SPECS[nearest]
-            parts += [positions[nearest] - grip, data.xquat[self.task.object_body_ids[nearest]],
+            body = self.task.object_body_ids[nearest]
+            parts += [data.xpos[body] - data.site_xpos[self._grip_site], data.xquat[body],
                       [float(spec.kind == kind) for kind in _SHAPES], (*spec.size, 0.0, 0.0)[:3]]  # fmt: skip
         return np.concatenate(parts).astype(np.float32)
 

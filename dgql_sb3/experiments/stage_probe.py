@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> None:
     target_objects: list[int] = []
     for i in range(args.episodes):
         obs, _ = env.reset(seed=1000 + i)
-        target_objects.append(object_under_gripper(env))
+        target_objects.append(env.unwrapped.nearest_object())  # type: ignore[attr-defined]
         greedy, _ = model.predict(obs, deterministic=True)
         rows["Q(terminate)"].append(q_first_head(model, obs, TERMINATE))
         rows["Q(lift closed)"].append(q_first_head(model, obs, LIFT_CLOSED))
@@ -167,14 +167,6 @@ def _cem_setting(text: str) -> tuple[int, int, int]:
     if not 1 <= elites <= samples or iterations < 1:
         raise argparse.ArgumentTypeError(f"need 1 <= ELITES <= SAMPLES and ITERATIONS >= 1, got {text!r}")
     return samples, elites, iterations
-
-
-def object_under_gripper(env: gym.Env) -> int:
-    """Index (into ``OBJECT_SPECS``) of the object horizontally nearest to the grip point."""
-    base = env.unwrapped
-    grip = np.asarray(base.grip_position)  # type: ignore[attr-defined]
-    positions = base.task.object_positions()  # type: ignore[attr-defined]
-    return int(np.argmin(np.linalg.norm(positions[:, :2] - grip[:2], axis=1)))
 
 
 def greedy_success(model: QTOpt, env: gym.Env, seed: int) -> float:
