@@ -38,3 +38,5 @@ DGQL/BinGraspState-v0:
   batch_size: 256
   gradient_steps: 4
   policy_kwargs: "dict(net_arch=[256, 256])"
+  env_kwargs:
+    object_centric: true  # the observation of every method (qtopt.yml)

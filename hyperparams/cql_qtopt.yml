@@ -35,7 +35,7 @@ DGQL/BinGrasp-v0:
 # (dgql_sb3/experiments/grasping.py) compares methods, not model sizes: [256, 256] with batch 256
 # cost 25x QT-Opt's CPU time per gradient step (docs/grasping/README.md).
 DGQL/BinGraspState-v0:
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: MlpPolicy
   demos: demos/bingrasp_100.npz
   demo_env_id: DGQL/BinGraspState-v0
@@ -45,9 +45,11 @@ DGQL/BinGraspState-v0:
   buffer_size: 200000
   learning_starts: 1000
   batch_size: 64
-  gamma: 0.9
-  exploration_fraction: 0.2
+  gamma: 0.97
+  exploration_fraction: 0.1
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[64, 64])"
   normalize: "{'norm_obs': True, 'norm_reward': False}"  # as QT-Opt's BinGraspState entry (qtopt.yml)
+  env_kwargs:
+    object_centric: true  # the observation of every method (qtopt.yml)

@@ -46,19 +46,26 @@ DGQL/BinGrasp-v0: &bingrasp-image
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[256])"
 
+# Gamma 0.97 and epsilon 0.5 -> 0.1 over the first 40,000 steps: the settings of the only DGQL runs
+# that reached stage 0 (docs/results.md 2c.5-7; gamma 0.9 and 0.99 were slower). object_centric adds
+# the nearest object's pose, shape and size to the state: with per-object slots only, a grasp learnt
+# on one object did not carry over to the others and DGQL plateaued at 0.25-0.55 per stage (2c.6).
+# Every method of the grasping comparison gets the same observation (dgql_sb3/experiments/grasping.py).
 DGQL/BinGraspState-v0: &bingrasp-state
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: MlpPolicy
   learning_rate: 0.0003
   buffer_size: 200000
   learning_starts: 1000
   batch_size: 64
-  gamma: 0.9
+  gamma: 0.97
   tau: 0.005
-  exploration_fraction: 0.2
+  exploration_fraction: 0.1
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[64, 64])"
+  env_kwargs:
+    object_centric: true
   # Observations normalized by running statistics (VecNormalize; rewards left alone): with raw
   # state features a 1 cm object height is 0.01 of input, and QT-Opt took 12k policy steps to learn
   # "lift once, then terminate" at stage 13 (0.3-0.6 greedy success); normalized, 2k steps, 0.85-0.95
@@ -75,14 +82,15 @@ DGQL/BinGraspReplay-v0:
         n_eval_episodes: 10
 
 # The recommended DGQL loop on state observations (benchmarks/bench_dgql_loop.py, docs/bingrasp.md):
-# K = 15 stages (the shipped demos have 20-28 steps: about 1.7 demo steps per stage), start reuse
+# K = 25 stages (the shipped demos have 20-28 steps: about one demo step per stage), start reuse
 # (64 pooled replay end states per stage, one reset in ten replays afresh), evaluations every
 # 500 policy steps. CurriculumCallback's eval env is rebuilt from this id and kwargs (same reuse).
 DGQL/BinGraspStateReplay-v0:
   <<: *bingrasp-state
   n_envs: 1
   env_kwargs:
-    num_stages: 15
+    object_centric: true
+    num_stages: 25
     replay_noise: 0.05
     start_pool_size: 64
     fresh_replay_share: 0.1

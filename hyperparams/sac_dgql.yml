@@ -8,19 +8,20 @@
 # python -m dgql_sb3.zoo train --algo sac --env DGQL/BinGraspStateReplay-v0 -conf hyperparams/sac_dgql.yml
 
 DGQL/BinGraspStateReplay-v0:
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: MlpPolicy
   n_envs: 1
   learning_rate: 0.0003
   buffer_size: 200000
   learning_starts: 1000
   batch_size: 64
-  gamma: 0.9
+  gamma: 0.97
   tau: 0.005
   policy_kwargs: "dict(net_arch=[64, 64])"
   normalize: "{'norm_obs': True, 'norm_reward': False}"  # as QT-Opt's BinGraspState entry (qtopt.yml)
   env_kwargs:
-    num_stages: 15
+    object_centric: true
+    num_stages: 25
     replay_noise: 0.05
     start_pool_size: 64
     fresh_replay_share: 0.1

@@ -531,17 +531,17 @@ def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_re
 
 
 def test_replay_ids_default_to_the_measured_curriculum_shape():
-    """K = 15 and replay noise 0.05 unless the caller says otherwise (docs/results.md, 2c)."""
+    """K = 25 and replay noise 0.05 unless the caller says otherwise (docs/results.md, 2c)."""
     from dgql_envs.bingrasp import REPLAY_DEFAULTS
 
     for env_id in ("DGQL/BinGraspStateReplay-v0", "DGQL/BinGraspReplay-v0"):
         spec = gym.spec(env_id)
-        assert spec.kwargs["num_stages"] == 15 == REPLAY_DEFAULTS["num_stages"]
+        assert spec.kwargs["num_stages"] == 25 == REPLAY_DEFAULTS["num_stages"]
         assert spec.kwargs["replay_noise"] == 0.05 == REPLAY_DEFAULTS["replay_noise"]
     env = gym.make("DGQL/BinGraspStateReplay-v0")
     try:
-        assert env.get_wrapper_attr("num_stages") == 15
-        assert env.reset(seed=0)[1]["curriculum_stage"] == 14
+        assert env.get_wrapper_attr("num_stages") == 25
+        assert env.reset(seed=0)[1]["curriculum_stage"] == 24
     finally:
         env.close()
     env = gym.make("DGQL/BinGraspStateReplay-v0", num_stages=25, replay_noise=0.0)

@@ -77,11 +77,11 @@ def test_the_fixed_stage_check_runs_both_inputs_and_skips_finished_runs(tmp_path
     assert len(fixed_stage.main(argv)) == 2 and out.read_text() == before  # nothing rerun
     assert "| 14 | normalized | - | 0 |" in capsys.readouterr().out
     # An override is another run (recorded with it), and reaches the model: K and the CEM settings.
-    overrides = ["--set", "env_kwargs.num_stages=25", "--set", "policy_kwargs=dict(net_arch=[8], cem_samples=16)"]
+    overrides = ["--set", "env_kwargs.num_stages=15", "--set", "policy_kwargs=dict(net_arch=[8], cem_samples=16)"]
     runs = fixed_stage.main([*argv, "--variants", "normalized", *overrides])
     assert len(runs) == 3 and runs[-1]["overrides"] == overrides[1::2]
-    assert runs[-1]["num_stages"] == 25 and runs[-1]["cem"] == [16, 6, 2] and runs[0]["num_stages"] == 15
-    assert "| 14 | normalized | env_kwargs.num_stages=25, policy_kwargs=dict(net_arch=[8], cem_samples=16) | 0 |" in (
+    assert runs[-1]["num_stages"] == 15 and runs[-1]["cem"] == [16, 6, 2] and runs[0]["num_stages"] == 25
+    assert "| 14 | normalized | env_kwargs.num_stages=15, policy_kwargs=dict(net_arch=[8], cem_samples=16) | 0 |" in (
         capsys.readouterr().out
     )
 

@@ -76,7 +76,8 @@ def test_accounting_counts_replayed_guide_and_evaluation_steps(suite: Path) -> N
     for method in ("dgql", "guide", "sac"):  # curriculum methods: replay (guide) and evaluation steps charged
         run = runs[(method, "demos100")]
         assert run["replay_steps"] > 0 and run["eval_steps"] > 0 and run["policy_steps"] < QUICK.budget
-        assert run["stage_curve"] and all(0 <= stage < 15 for _steps, stage, _success in run["stage_curve"])
+        num_stages = grasping.hyperparams(QUICK, "qtopt", QUICK.replay_id)["env_kwargs"]["num_stages"]
+        assert run["stage_curve"] and all(0 <= stage < num_stages for _steps, stage, _success in run["stage_curve"])
     for method in ("qtopt", "cql", "awac"):  # no replay; scenes100 resets to demo scenes without replaying
         for condition in ("demos100", "scenes100"):
             run = runs[(method, condition)]
@@ -102,7 +103,7 @@ def test_a_finished_job_of_other_hyperparameters_is_not_skipped_silently(suite: 
     name = "dgql__demos100__seed0.json"
     result = json.loads((suite / "jobs" / name).read_text())
     (entry,) = result["hyperparams"].values()  # the job's one YAML entry, as the YAML gives it today
-    assert entry["gamma"] == 0.9 and entry["normalize"] == "{'norm_obs': True, 'norm_reward': False}"
+    assert entry["gamma"] == 0.97 and entry["normalize"] == "{'norm_obs': True, 'norm_reward': False}"
     entry["gamma"] = 0.99  # as if the job had been trained before the YAML changed
     (tmp_path / "jobs").mkdir()
     (tmp_path / "jobs" / name).write_text(json.dumps(result))
@@ -182,3 +183,19 @@ def test_an_unshipped_demo_set_is_recorded_once_and_its_scenes_checked(tmp_path:
     assert grasping.held_out_seeds(QUICK, [path])[0] == 1_000_000
     with pytest.raises(SystemExit, match="preset cpu has no condition .'demos20000'."):
         grasping.main(["--conditions", "demos20000", "--out", str(tmp_path)])
+
+
+def test_every_method_sees_the_same_observation(monkeypatch):
+    """The plain QT-Opt entry's env kwargs (object-centric state) are every method's; a differing entry is refused."""
+    assert grasping.observation_kwargs(QUICK) == {"object_centric": True}
+    real = grasping.hyperparams
+
+    def awac_without_them(preset, algo, env_id):
+        entry = real(preset, algo, env_id)
+        if algo == "awac":
+            entry["env_kwargs"] = {}
+        return entry
+
+    monkeypatch.setattr(grasping, "hyperparams", awac_without_them)
+    with pytest.raises(ValueError, match=r"awac.yml DGQL/BinGraspState-v0 sets env_kwargs \{\}, but every method"):
+        grasping.observation_kwargs(QUICK)

@@ -35,11 +35,11 @@ def test_bad_noise_settings_are_refused(entry, n_actions, match):
 def test_overrides_set_model_and_env_keys_without_touching_the_entry():
     entry = read_hyperparams("qtopt", "DGQL/BinGraspStateReplay-v0")
     changed = apply_overrides(
-        entry, ["noise_type=normal", "noise_std=0.3", "env_kwargs.num_stages=25", "policy_kwargs=dict(net_arch=[32])"]
+        entry, ["noise_type=normal", "noise_std=0.3", "env_kwargs.num_stages=9", "policy_kwargs=dict(net_arch=[32])"]
     )
     assert changed["noise_type"] == "normal" and changed["noise_std"] == 0.3
-    assert changed["env_kwargs"]["num_stages"] == 25 and changed["policy_kwargs"] == {"net_arch": [32]}
-    assert entry["env_kwargs"]["num_stages"] == 15 and "noise_type" not in entry
+    assert changed["env_kwargs"]["num_stages"] == 9 and changed["policy_kwargs"] == {"net_arch": [32]}
+    assert entry["env_kwargs"]["num_stages"] == 25 and "noise_type" not in entry
     with pytest.raises(ValueError, match="KEY=VALUE"):
         apply_overrides(entry, ["noise_std"])
 

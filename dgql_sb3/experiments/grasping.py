@@ -61,6 +61,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 import dgql_envs
+from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
 from dgql_sb3.experiments.bingrasp_run import (
@@ -119,8 +120,8 @@ class Preset:
 
 
 PRESETS = {
-    # State observations, ~8.5 CPU-hours with 3 seeds (estimate) on the 2-core machine (docs/grasping/README.md).
-    "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=60_000,
+    # State observations; DGQL needs ~400k env steps here (docs/grasping/README.md: sizing, CPU-hours).
+    "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400_000,
                   true_start_every=5_000, true_start_episodes=20),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
     "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
@@ -166,7 +167,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--preset",
         choices=("cpu", "paper"),
         default=defaults.preset,
-        help="cpu: state ids, MLP heads, 60,000 env steps per job, ~8.5 CPU-hours for 3 seeds; "
+        help="cpu: state ids, MLP heads, 400,000 env steps per job (~1 CPU-hour per RL job); "
         "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
@@ -324,6 +325,28 @@ def job_hyperparams(job: Job, preset: Preset) -> dict[str, Any]:
     return json.loads(json.dumps(entries, default=str))  # type: ignore[no-any-return]
 
 
+def observation_kwargs(preset: Preset) -> dict[str, Any]:
+    """The env kwargs of the observation every method gets: those of ``qtopt.yml``'s plain entry.
+
+    Every env a job makes gets them (training, true-start evaluation, the demos' observations, the
+    guide's inner env), so methods differ in what they learn, not in what they see.
+
+    Raises:
+        ValueError: an entry the suite reads sets other env kwargs (the curriculum's aside).
+    """
+    reference = dict(hyperparams(preset, "qtopt", preset.plain_id).get("env_kwargs", {}))
+    for algo, which in sorted({entry for entries in METHOD_ENTRIES.values() for entry in entries}):
+        env_id = preset.plain_id if which == "plain" else preset.replay_id
+        kwargs = hyperparams(preset, algo, env_id).get("env_kwargs", {})
+        seen = {key: value for key, value in kwargs.items() if key not in CURRICULUM_KWARGS}
+        if seen != reference:
+            raise ValueError(
+                f"hyperparams/{algo}.yml {env_id} sets env_kwargs {seen}, but every method of the comparison must "
+                f"see the observation of qtopt.yml {preset.plain_id}: {reference}"
+            )
+    return reference
+
+
 def check_finished_job(path: Path, job: Job, preset: Preset) -> None:
     """Raise unless the finished job at ``path`` is valid and ran this preset with today's YAML entries."""
     result = load_job_result(path, preset)
@@ -391,15 +414,17 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     seeds = held_out_seeds(preset)
     demos = demo_path(preset, job.condition, out / "jobs" / ".demos")
     num_demos = len(dgql_envs.load_demos(demos).demos)
-    eval_env = gym.make(preset.plain_id)
+    observation = observation_kwargs(preset)
+    eval_env = gym.make(preset.plain_id, **observation)
     bar = tqdm(total=preset.budget, desc=job.name, position=bar_position, leave=False,
                disable=bar_position is None, unit="step")  # fmt: skip
     offline_steps = 0
     algo_cls: type[OffPolicyAlgorithm]
     if job.method in ("bc", "guide"):
         entry = hyperparams(preset, "bc", preset.plain_id)
-        bc = BC(entry["policy"], preset.plain_id, demos=demos, seed=job.seed, device=preset.device,
-                **model_kwargs(entry, drop=("demos", "gradient_steps")))  # fmt: skip
+        bc = BC(entry["policy"], gym.make(preset.plain_id, **observation), demos=demos, seed=job.seed,
+                device=preset.device, demo_env_id=preset.plain_id, demo_env_kwargs=observation,
+                **model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id")))  # fmt: skip
         offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
         bc.pretrain(offline_steps)
     if job.method == "bc":
@@ -415,7 +440,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             entry = {**hyperparams(preset, "qtopt", preset.plain_id), "callback": dgql_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
-                                          "guide_horizon": math.ceil(float(np.mean(lengths)))}  # fmt: skip
+                                          "guide_horizon": math.ceil(float(np.mean(lengths))), **observation}  # fmt: skip
             if "num_stages" in dgql_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
@@ -427,10 +452,10 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             algo = {"qtopt": "qtopt", "cql": "cql_qtopt", "awac": "awac"}[job.method]
             entry = hyperparams(preset, algo, preset.plain_id)
             if job.method != "qtopt":
-                entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id}
-            env_id, env_kwargs = preset.plain_id, {}
+                entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id, "demo_env_kwargs": observation}
+            env_id, env_kwargs = preset.plain_id, dict(observation)
             if job.condition == "scenes100":
-                env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0}
+                env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0, **observation}
             baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
             algo_cls = baselines[job.method]
         env = make_vec_env(env_id, n_envs=1, seed=job.seed, env_kwargs=env_kwargs)
@@ -673,6 +698,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     recorded = [record_missing_demo_set(c, cache) for c in sorted({job.condition for job in jobs})
                 if not is_shipped(DEMO_FILES[c])]  # fmt: skip
     held_out_seeds(preset, recorded)  # fail before any job if the held-out scenes were demo scenes
+    observation_kwargs(preset)  # and if the methods' entries would see different observations
     done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
     for job in done:  # refuse another preset's files, and jobs of other hyperparameters
         check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
