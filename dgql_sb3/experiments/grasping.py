@@ -439,8 +439,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             dgql_entry = hyperparams(preset, "qtopt", preset.replay_id)
             entry = {**hyperparams(preset, "qtopt", preset.plain_id), "callback": dgql_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
+            horizon = math.ceil(float(np.mean(lengths)))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
-                                          "guide_horizon": math.ceil(float(np.mean(lengths))), **observation}  # fmt: skip
+                                          "guide_horizon": horizon, **observation}  # fmt: skip
             if "num_stages" in dgql_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
