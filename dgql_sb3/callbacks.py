@@ -115,6 +115,10 @@ class CurriculumCallback(BaseCallback):
         eval_every_episodes: if set, evaluate after every this many finished training episodes
             instead, while the stage is above 0; at stage 0 there is nothing left to advance and
             evaluations (for the log) fall back to every ``eval_freq`` calls.
+        final_stage_eval_freq: at stage 0 (the true start: nothing left to advance), evaluate only
+            every this many calls; ``None``: as at the other stages. Those evaluations only log
+            the success at stage 0, yet their env steps count (``eval_steps``); with a budget of
+            env steps, a sparser log leaves more of it to training.
         n_eval_episodes: episodes per evaluation.
         eval_env: env to evaluate in; ``None`` rebuilds one from the training env's spec.
         deterministic: evaluate the greedy policy.
@@ -136,9 +140,13 @@ class CurriculumCallback(BaseCallback):
         eval_every_episodes: int | None = None,
         stage_check: str = "evaluation",
         window: int = 10,
+        final_stage_eval_freq: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        if final_stage_eval_freq is not None and final_stage_eval_freq < 1:
+            raise ValueError(f"final_stage_eval_freq must be >= 1 or None, got {final_stage_eval_freq}")
+        self.final_stage_eval_freq = final_stage_eval_freq
         if eval_every_episodes is not None and eval_every_episodes < 1:
             raise ValueError(f"eval_every_episodes must be >= 1 or None, got {eval_every_episodes}")
         if stage_check not in STAGE_CHECKS:
@@ -236,6 +244,8 @@ class CurriculumCallback(BaseCallback):
         return int(sum(self.training_env.get_attr("total_restored_starts")))
 
     def _due(self) -> bool:
+        if self.stage == 0 and self.final_stage_eval_freq is not None:
+            return self.n_calls % self.final_stage_eval_freq == 0
         if self.eval_every_episodes is None or self.stage == 0:
             return self.n_calls % self.eval_freq == 0
         self._episodes_since_eval += int(np.sum(self.locals["dones"]))

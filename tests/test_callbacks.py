@@ -152,6 +152,20 @@ def test_eval_every_episode_as_in_algorithm_1(line_demos):
         CurriculumCallback(eval_every_episodes=0)
 
 
+def test_evaluations_at_stage_0_can_be_sparser(line_demos):
+    """At the true start nothing is left to decide: final_stage_eval_freq thins the log-only evaluations."""
+    counts = {}
+    for final in (None, 25):
+        model = DQN("MlpPolicy", _line6(line_demos, curriculum_stage=0), seed=0, **FAST_DQN)
+        callback = CurriculumCallback(eval_freq=5, n_eval_episodes=1, final_stage_eval_freq=final)
+        model.learn(100, callback=callback)
+        assert {r.evaluated_stage for r in callback.history} == {0}
+        counts[final] = [r.timesteps for r in callback.history]
+    assert counts[None] == list(range(5, 101, 5)) and counts[25] == [25, 50, 75, 100]
+    with pytest.raises(ValueError, match="final_stage_eval_freq"):
+        CurriculumCallback(final_stage_eval_freq=0)
+
+
 def test_an_out_of_range_stage_is_refused_in_the_parent_before_subprocess_workers_see_it(line_demos):
     # SB3's SubprocVecEnv workers die on an exception in env_method; the parent then sees a bare EOFError.
     env = make_vec_env(EnvMaker("DGQL/LineGrid-v0", length=6, demos=line_demos), n_envs=2, vec_env_cls=SubprocVecEnv)

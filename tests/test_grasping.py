@@ -121,6 +121,18 @@ def test_a_partial_suite_gives_a_partial_table(suite: Path, tmp_path: Path) -> N
     assert [row.split(" | ")[0:2] for row in rows[1:]] == [["| dgql", "demos100"], ["| qtopt", "demos100"]]
 
 
+def test_the_report_reads_the_end_of_a_curve_from_its_last_checks(suite: Path, tmp_path: Path) -> None:
+    """Besides the last evaluation (noisy: 20 scenes in the cpu preset), the mean of the last LAST_CHECKS."""
+    result = json.loads((suite / "jobs" / "dgql__demos100__seed0.json").read_text())
+    result["curve"] = [[step, success] for step, success in enumerate([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])]
+    result["final_success"] = 1.0
+    (tmp_path / "jobs").mkdir()
+    (tmp_path / "jobs" / "dgql__demos100__seed0.json").write_text(json.dumps(result))
+    grasping.main(["--quick", "--report-only", "--no-progress", "--out", str(tmp_path)])
+    (row,) = [line for line in (tmp_path / "grasping.md").read_text().splitlines() if line.startswith("| dgql")]
+    assert grasping.LAST_CHECKS == 5 and row.split(" | ")[4:6] == ["1.00 ± 0.00", "0.60 ± 0.00"]
+
+
 def test_a_bad_job_file_is_refused(suite: Path, tmp_path: Path) -> None:
     result = json.loads((suite / "jobs" / "dgql__demos100__seed0.json").read_text())
     result["replay_steps"] += 1

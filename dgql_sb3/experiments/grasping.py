@@ -94,6 +94,8 @@ DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", 
 RUN_KEYS = ("method", "condition", "demos", "seed", "env_steps", "policy_steps", "replay_steps", "eval_steps",
             "final_success", "curve")  # fmt: skip
 RESULT_VERSION = 1
+#: The report's steadier reading of the end: the mean of a run's last this many true-start evaluations.
+LAST_CHECKS = 5
 
 
 @dataclass(frozen=True)
@@ -539,12 +541,14 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
     lines = [
         f"# Grasping comparison (preset {preset.name}, budget {preset.budget:,} env steps per job)", "",
         "True-start success on held-out scenes (seeds from 1,000,000) at the end of the budget, mean and std "
-        "over seeds; env steps = policy + replayed (or guide) + curriculum-evaluation steps; first env step "
+        f"over seeds, and the mean of each seed's last {LAST_CHECKS} true-start evaluations (every "
+        f"{preset.true_start_every:,} env steps, {preset.true_start_episodes} scenes each: one evaluation's "
+        "standard error is up to 0.5 / sqrt(scenes)); env steps = policy + replayed (or guide) + curriculum-evaluation steps; first env step "
         "count with true-start success >= 0.8 (median over the seeds that reached it). Built from "
         "`jobs/*.json` by `python -m dgql_sb3.experiments.grasping --report-only`.", "",
-        "| method | condition | demos | seeds | success (mean ± std) | env steps to >= 0.8 | env steps | "
-        "policy | replayed | curriculum eval | offline grad steps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| method | condition | demos | seeds | success (mean ± std) | last {LAST_CHECKS} checks (mean ± std) | "
+        "env steps to >= 0.8 | env steps | policy | replayed | curriculum eval | offline grad steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for condition, block in SUITE:
         for method in block:
@@ -552,6 +556,7 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
             if not group:
                 continue
             finals = [r["final_success"] for r in group]
+            lasts = [float(np.mean([success for _steps, success in r["curve"][-LAST_CHECKS:]])) for r in group]
             reached = [s for s in (steps_to_success(r["curve"]) for r in group) if s is not None]
             to_target = "not reached" if not reached else f"{np.median(reached):,.0f} ({len(reached)}/{len(group)})"
 
@@ -560,7 +565,8 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
 
             lines.append(
                 f"| {method} | {condition} | {group[0]['demos']} | {len(group)} | "
-                f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {to_target} | {mean('env_steps')} | "
+                f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {np.mean(lasts):.2f} ± {np.std(lasts):.2f} | "
+                f"{to_target} | {mean('env_steps')} | "
                 f"{mean('policy_steps')} | {mean('replay_steps')} | {mean('eval_steps')} | "
                 f"{mean('offline_gradient_steps')} |"
             )
