@@ -543,7 +543,8 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
         "True-start success on held-out scenes (seeds from 1,000,000) at the end of the budget, mean and std "
         f"over seeds, and the mean of each seed's last {LAST_CHECKS} true-start evaluations (every "
         f"{preset.true_start_every:,} env steps, {preset.true_start_episodes} scenes each: one evaluation's "
-        "standard error is up to 0.5 / sqrt(scenes)); env steps = policy + replayed (or guide) + curriculum-evaluation steps; first env step "
+        "standard error is up to 0.5 / sqrt(scenes)); env steps = policy + replayed (or guide) + "
+        "curriculum-evaluation steps; first env step "
         "count with true-start success >= 0.8 (median over the seeds that reached it). Built from "
         "`jobs/*.json` by `python -m dgql_sb3.experiments.grasping --report-only`.", "",
         f"| method | condition | demos | seeds | success (mean ± std) | last {LAST_CHECKS} checks (mean ± std) | "
