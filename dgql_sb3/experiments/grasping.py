@@ -621,7 +621,7 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
             median, low, high = _band([[[s, stage] for s, stage, _ok in c] for c in staged], grid)
             stage_axis.plot(grid, median, color="black", linestyle=":", label="stage (right axis)")
             stage_axis.set(ylabel="curriculum stage (median)", ylim=(-0.5, None))
-            stage_axis.legend(fontsize=8, loc="lower right")
+            stage_axis.legend(fontsize=8, loc="upper right")
     first.set(title="2a: DGQL, 100 demos")
     for axis, (title, conditions, methods) in zip(axes.flat[1:], panels, strict=False):
         for condition, linestyle in zip(conditions, ("-", "--"), strict=False):
@@ -635,10 +635,13 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
                           label=f"{label} ({len(group)} seeds)")  # fmt: skip
                 axis.fill_between(grid, low, high, color=colors[method], alpha=0.15)
         axis.set(title=title)
+    thousands = matplotlib.ticker.FuncFormatter(lambda steps, _position: f"{steps / 1000:g}k" if steps else "0")
     for axis in axes.flat:
-        axis.set(xlabel="env steps (policy + replay + curriculum eval)", ylabel="success", ylim=(-0.05, 1.05))
+        axis.set(xlabel="env steps (policy + replay + curriculum eval)", ylabel="success", ylim=(-0.05, 1.05),
+                 xlim=(0, preset.budget))  # fmt: skip
+        axis.xaxis.set_major_formatter(thousands)
         if axis.get_legend_handles_labels()[0]:
-            axis.legend(fontsize=8)
+            axis.legend(fontsize=8, loc="upper left")
     fig.suptitle(f"BinGrasp, preset {preset.name}: median over seeds, band min to max")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
