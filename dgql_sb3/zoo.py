@@ -133,13 +133,18 @@ def is_curriculum_env(env_id: str, env_kwargs: dict[str, Any]) -> bool:
 
 
 def _at_true_start(command: str, args: list[str]) -> list[str]:
-    """``args`` of ``enjoy``/``record-video`` with ``--env-kwargs curriculum_stage:0`` for a curriculum env.
+    """``args`` of ``enjoy``/``record-video`` with the run's env kwargs and, for a curriculum env, stage 0.
 
-    Nothing is added when the user names a stage or the env has no curriculum.
+    The env kwargs the run was trained with (its ``config.yml``, i.e. the YAML entry's or the
+    training command line's) are passed on unless the user names them: rl_zoo3's ``record_video``
+    does not read them, and its ``enjoy`` drops them when the training command line had any, so a
+    run trained with, say, ``object_centric: true`` would be watched with another observation.
+    ``--env-kwargs curriculum_stage:0`` (the true start) is added for a curriculum env unless the
+    user names a stage.
     """
     known = _watch_parser().parse_known_args(args)[0]
     given = _env_kwargs_values(known.env_kwargs or [])
-    if known.env is None or known.algo is None or "curriculum_stage" in given:
+    if known.env is None or known.algo is None:
         return args
     import dgql_envs  # noqa: F401  (registers the DGQL ids)
 
@@ -147,16 +152,19 @@ def _at_true_start(command: str, args: list[str]) -> list[str]:
         saved = _saved_env_kwargs(known.folder, known.algo, known.env, known.exp_id)
     except (OSError, ValueError):
         saved = {}  # no such run: rl_zoo3 reports that itself
-    if not is_curriculum_env(known.env, {**saved, **given}):
+    extra = [f"{key}:{value!r}" for key, value in saved.items() if key not in given and key != "curriculum_stage"]
+    if "curriculum_stage" not in given and is_curriculum_env(known.env, {**saved, **given}):
+        print(
+            f"dgql: {command} runs {known.env} at curriculum stage 0, the task's true start "
+            "(pass --env-kwargs curriculum_stage:N to watch another stage)"
+        )
+        extra.append("curriculum_stage:0")
+    if not extra:
         return args
-    print(
-        f"dgql: {command} runs {known.env} at curriculum stage 0, the task's true start "
-        "(pass --env-kwargs curriculum_stage:N to watch another stage)"
-    )
     if "--env-kwargs" in args:
         at = args.index("--env-kwargs") + 1
-        return [*args[:at], "curriculum_stage:0", *args[at:]]
-    return [*args, "--env-kwargs", "curriculum_stage:0"]
+        return [*args[:at], *extra, *args[at:]]
+    return [*args, "--env-kwargs", *extra]
 
 
 def _env_kwargs_values(pairs: Sequence[str]) -> dict[str, Any]:

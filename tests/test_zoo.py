@@ -165,6 +165,10 @@ def test_record_video_writes_a_video_of_bingrasp(tmp_path: Path) -> None:
     trained = _train(tmp_path, "--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0", "-n", "20")
     assert trained.returncode == 0, trained.stderr[-3000:]
     out = tmp_path / "videos"
+    # The run's env kwargs (the YAML entry's object-centric state, K) reach rl_zoo3's record_video.
+    watched = zoo._at_true_start("record-video", ["--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0",
+                                                  "-f", str(tmp_path)])  # fmt: skip
+    assert {"object_centric:True", "num_stages:25", "curriculum_stage:0"} <= set(watched)
     result = _zoo(tmp_path, "record-video", "--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0",
                   "-f", str(tmp_path), "-n", "10", "-o", str(out))  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
