@@ -46,7 +46,7 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     assert "true start, 1 held-out scenes, CEM (64, 6, 2)" in printed and "held-out scenes, CEM (16, 4, 2)" in printed
     with pytest.raises(SystemExit):
         stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--cem", "4,8,2"])  # more elites than samples
-    probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0"), statistics)
+    probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0", object_centric=True), statistics)
     raw, _ = probe_env.env.reset(seed=0)
     seen, _ = probe_env.reset(seed=0)
     assert not np.allclose(raw, seen) and np.all(np.abs(seen) <= 10)
