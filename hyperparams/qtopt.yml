@@ -99,3 +99,6 @@ DGQL/BinGraspStateReplay-v0:
         threshold: 0.8
         eval_freq: 500
         n_eval_episodes: 10
+        # At stage 0 (the true start) the evaluations only log: every 5000 policy steps, not 500.
+        # At 500, ~37% of a 400k-env-step budget after the curriculum went to them (docs/grasping/README.md).
+        final_stage_eval_freq: 5000

@@ -33,12 +33,26 @@ def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("grasping")
     result = subprocess.run(
         [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--seeds", "1", "--workers", "2",
-         "--no-progress", "--out", str(out)],
+         "--no-progress", "--save-models", "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert "22 jobs: 0 finished (skipped), 22 to run" in result.stdout
     return out
+
+
+def test_saved_models_are_the_jobs_final_policies_and_the_stage_probe_reads_them(suite: Path, capsys) -> None:
+    from dgql_sb3.experiments import stage_probe
+
+    models = suite / "models"
+    jobs = grasping.suite_jobs(grasping.METHODS, QUICK.conditions, 1)
+    assert sorted(path.stem for path in models.glob("*.zip")) == sorted(job.name for job in jobs)
+    # The RL entries normalize observations (BC's does not): their statistics are saved beside the model.
+    assert (models / "dgql__demos100__seed0.vecnormalize.pkl").is_file()
+    assert not (models / "bc__demos100__seed0.vecnormalize.pkl").exists()
+    stage_probe.main([str(models / "dgql__demos100__seed0.zip"), "--stage", "0", "--episodes", "1", "--held-out", "1"])
+    printed = capsys.readouterr().out
+    assert "success: greedy" in printed and "true start, 1 held-out scenes" in printed
 
 
 def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> None:

@@ -160,6 +160,7 @@ class Args:
     out: Path | None = None
     progress: bool = True
     report_only: bool = False
+    save_models: bool = False
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -213,6 +214,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
         action=argparse.BooleanOptionalAction,
         default=defaults.progress,
         help="progress bars per job and overall",
+    )
+    parser.add_argument(
+        "--save-models",
+        action="store_true",
+        help="also save each job's final model (OUT/models/JOB.zip, and JOB.vecnormalize.pkl where the "
+        "entry normalizes), e.g. for python -m dgql_sb3.experiments.stage_probe; not part of the results",
     )
     parser.add_argument(
         "--report-only",
@@ -409,8 +416,13 @@ class JobRecorder(BaseCallback):
         return env_steps < self.budget
 
 
-def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None) -> dict[str, Any]:
-    """Train one (method, condition, seed), write its result file and return the result."""
+def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None,
+            save_models: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Train one (method, condition, seed), write its result file and return the result.
+
+    With ``save_models``, the final model also goes to ``out/models/<job>.zip`` (its VecNormalize
+    statistics beside it as ``<job>.vecnormalize.pkl``): the policy the last true-start check measured.
+    """
     th.set_num_threads(1)
     start, cpu_start = time.perf_counter(), time.process_time()
     seeds = held_out_seeds(preset)
@@ -434,6 +446,8 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         success, true_start_steps = true_start_success(bc, eval_env, seeds)  # type: ignore[arg-type]
         curve, env_steps, policy_steps, replay_steps, eval_steps = [[0, success]], 0, 0, 0, 0
         stage_curve: list[list[float]] = []
+        if save_models:
+            bc.save(out / "models" / f"{job.name}.zip")
     else:
         if job.method == "guide":
             guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
@@ -484,6 +498,10 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         stage_curve = [] if curriculum is None else [
             [r.timesteps + r.replay_steps + r.eval_steps, r.evaluated_stage, r.success] for r in curriculum.history
         ]  # fmt: skip
+        if save_models:
+            model.save(out / "models" / f"{job.name}.zip")
+            if isinstance(env, VecNormalize):
+                env.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
         env.close()
         if job.method == "guide":
             guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
@@ -654,20 +672,21 @@ def _worker_init() -> None:
 
 
 def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress: bool,
-              on_done: Callable[[Job, BaseException | None], None]) -> None:  # fmt: skip
+              on_done: Callable[[Job, BaseException | None], None], save_models: bool = False) -> None:  # fmt: skip
     """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on."""
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
-        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None): job
+        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None, save_models): job
                    for i, job in enumerate(jobs)}  # fmt: skip
         for future in as_completed(futures):
             on_done(futures[future], future.exception())
 
 
 def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
-            on_done: Callable[[Job, BaseException | None], None]) -> None:  # fmt: skip
+            on_done: Callable[[Job, BaseException | None], None], save_models: bool = False) -> None:  # fmt: skip
     """The jobs as Ray tasks, their files written here.
 
     One CPU per job, and one GPU too where the preset's device is not ``"cpu"`` and the cluster has GPUs.
+    Saved models (``save_models``) stay on the node that ran the job (under the same ``out`` path).
     """
     try:
         import ray
@@ -678,7 +697,7 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
         ray.init(num_cpus=workers) if address == "local" else ray.init(address=address)
     gpus = 1 if preset.device != "cpu" and ray.cluster_resources().get("GPU", 0) > 0 else 0
     task = ray.remote(num_cpus=1, num_gpus=gpus)(run_job)
-    pending = {task.remote(job, preset, out.resolve(), None): job for job in jobs}
+    pending = {task.remote(job, preset, out.resolve(), None, save_models): job for job in jobs}
     try:
         while pending:
             (ref,), _ = ray.wait(list(pending), num_returns=1)
@@ -725,9 +744,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             tqdm.write(f"{job.name} failed: {error!r}")
 
     if todo and args.ray_address is not None:
-        run_ray(todo, preset, out, args.ray_address, args.workers, on_done)
+        run_ray(todo, preset, out, args.ray_address, args.workers, on_done, args.save_models)
     elif todo:
-        run_local(todo, preset, out, args.workers, args.progress, on_done)
+        run_local(todo, preset, out, args.workers, args.progress, on_done, args.save_models)
     overall.close()
     runs = write_report(out, preset)
     print(f"wrote {out / 'grasping.md'} ({len(runs)} runs)")
