@@ -41,9 +41,13 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "Q(terminate)" in printed and "success: greedy" in printed
     assert "success: greedy, CEM (16, 4, 2) (model's (64, 6, 2))" in printed
-    assert "by the object under the gripper" in printed  # one row for the one start's object follows
-    assert sum(f"    {spec.name} " in printed for spec in OBJECT_SPECS) == 1
-    assert "true start, 1 held-out scenes, CEM (64, 6, 2)" in printed and "held-out scenes, CEM (16, 4, 2)" in printed
+    # One row for the one start's object follows each split (the stage's starts, then the true start's).
+    at_stage, at_true_start = printed.split("true start by the object under the gripper")
+    assert "by the object under the gripper" in at_stage
+    assert sum(f"    {spec.name} " in at_stage for spec in OBJECT_SPECS) == 1
+    assert sum(f"    {spec.name} " in at_true_start for spec in OBJECT_SPECS) == 1
+    assert "true start, 1 held-out scenes from seed 1,000,000, CEM (64, 6, 2)" in printed
+    assert "held-out scenes from seed 1,000,000, CEM (16, 4, 2)" in printed
     with pytest.raises(SystemExit):
         stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--cem", "4,8,2"])  # more elites than samples
     probe_env = stage_probe.NormalizedObservations(gym.make("DGQL/BinGraspState-v0", object_centric=True), statistics)

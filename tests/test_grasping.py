@@ -50,9 +50,13 @@ def test_saved_models_are_the_jobs_final_policies_and_the_stage_probe_reads_them
     # The RL entries normalize observations (BC's does not): their statistics are saved beside the model.
     assert (models / "dgql__demos100__seed0.vecnormalize.pkl").is_file()
     assert not (models / "bc__demos100__seed0.vecnormalize.pkl").exists()
-    stage_probe.main([str(models / "dgql__demos100__seed0.zip"), "--stage", "0", "--episodes", "1", "--held-out", "1"])
+    stage_probe.main([str(models / "dgql__demos100__seed0.zip"), "--stage", "0", "--episodes", "1", "--held-out", "2",
+                      "--scene-start", "2000000", "--by-object", "--trace-failures", "2"])  # fmt: skip
     printed = capsys.readouterr().out
-    assert "success: greedy" in printed and "true start, 1 held-out scenes" in printed
+    assert "success: greedy" in printed and "true start, 2 held-out scenes from seed 2,000,000" in printed
+    assert "true start by the object under the gripper" in printed
+    # A 400-step quick model does not grasp: both scenes fail, and are traced step by step.
+    assert printed.count("failed true start, scene 200000") == 2 and "reward 0: " in printed
 
 
 def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> None:

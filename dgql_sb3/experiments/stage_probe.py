@@ -20,7 +20,10 @@ it rises with a more thorough argmax, the critic knows better than the policy ac
 from the true start (the plain id, no replay) on the N held-out scenes of ``bingrasp_run``
 (seeds 1,000,000, ...): next to the stage's starts (demo scenes), how far the policy generalizes.
 ``--by-object`` splits Q(greedy) and the greedy success by the object nearest under the gripper at
-the start (at a descent stage: the one the demo is about to grasp).
+the start (at a descent stage: the one the demo is about to grasp), and with ``--held-out`` the
+true-start success too. ``--scene-start S`` takes the true-start scenes from seed S instead (e.g.
+2,000,000: a validation range, so that a diagnosis does not read the scenes a run reports);
+``--trace-failures N`` prints N failed true-start episodes step by step.
 """
 
 from __future__ import annotations
@@ -89,10 +92,20 @@ def main(argv: list[str] | None = None) -> None:
         help="also measure greedy success from the true start on N held-out scenes (seeds 1,000,000+)",
     )  # fmt: skip
     parser.add_argument(
+        "--scene-start", type=int, default=HELD_OUT_SEED_START, metavar="SEED",
+        help="first seed of the --held-out scenes (default 1,000,000: the scenes the runs report)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--trace-failures", type=int, default=0, metavar="N",
+        help="with --held-out: print up to N failed true-start episodes (the model's CEM) step by step",
+    )  # fmt: skip
+    parser.add_argument(
         "--by-object", action="store_true",
         help="also split Q(greedy) and greedy success by the object under the gripper",
     )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.scene_start < 0 or args.held_out < 0 or args.trace_failures < 0:
+        parser.error("--scene-start, --held-out and --trace-failures must be >= 0")
     # The run's env settings when the model has a bingrasp_run record beside it, else the YAML's.
     record = args.model.with_suffix(".json")
     run_kwargs = json.loads(record.read_text()).get("settings", {}).get("env_kwargs") if record.is_file() else None
@@ -150,9 +163,16 @@ def main(argv: list[str] | None = None) -> None:
             successes = [greedy_success(model, env, 1000 + i) for i in range(args.episodes)]
             print(f"  success: greedy, CEM {setting} (model's {own})  {np.mean(successes):6.3f}")
         if held_out_env is not None:
-            scenes = [HELD_OUT_SEED_START + i for i in range(args.held_out)]
+            scenes = [args.scene_start + i for i in range(args.held_out)]
             successes = [greedy_success(model, held_out_env, seed) for seed in scenes]
-            print(f"  true start, {args.held_out} held-out scenes, CEM {setting}  {np.mean(successes):6.3f}")
+            print(f"  true start, {args.held_out} held-out scenes from seed {args.scene_start:,}, CEM {setting}  "
+                  f"{np.mean(successes):6.3f}")  # fmt: skip
+            if setting == own and args.by_object:
+                _print_by_object(held_out_env, scenes, successes)
+            if setting == own:
+                failures = [seed for seed, success in zip(scenes, successes) if success < 1][: args.trace_failures]
+                for seed in failures:
+                    print(f"  failed true start, scene {seed}: {trace_episode(model, held_out_env, seed)}")
     model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = own
     for i in range(args.trace):
         print(f"greedy episode from seed {1000 + i}: {trace_episode(model, env, 1000 + i)}")
@@ -167,6 +187,19 @@ def _cem_setting(text: str) -> tuple[int, int, int]:
     if not 1 <= elites <= samples or iterations < 1:
         raise argparse.ArgumentTypeError(f"need 1 <= ELITES <= SAMPLES and ITERATIONS >= 1, got {text!r}")
     return samples, elites, iterations
+
+
+def _print_by_object(env: gym.Env, scenes: list[int], successes: list[float]) -> None:
+    """True-start success split by the object nearest under the gripper at the start."""
+    targets = []
+    for seed in scenes:
+        env.reset(seed=seed)
+        targets.append(env.unwrapped.nearest_object())  # type: ignore[attr-defined]
+    print("  true start by the object under the gripper at the start: scenes, success: greedy")
+    for index, spec in enumerate(OBJECT_SPECS):
+        chosen = np.array(targets) == index
+        if chosen.any():
+            print(f"    {spec.name:12s} {int(chosen.sum()):4d}  {np.mean(np.array(successes)[chosen]):6.3f}")
 
 
 def greedy_success(model: QTOpt, env: gym.Env, seed: int) -> float:
