@@ -229,3 +229,51 @@ def test_every_method_sees_the_same_observation(monkeypatch):
     monkeypatch.setattr(grasping, "hyperparams", awac_without_them)
     with pytest.raises(ValueError, match=r"awac.yml DGQL/BinGraspState-v0 sets env_kwargs \{\}, but every method"):
         grasping.observation_kwargs(QUICK)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads parent pids from /proc (Linux)")
+def test_the_workers_of_a_killed_suite_stop_instead_of_finishing_their_jobs(tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    def children(pid: int) -> list[int]:
+        found = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue  # the process ended while being read
+            if int(fields[1]) == pid:
+                found.append(int(stat.parent.name))
+        return found
+
+    def alive(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    # One QT-Opt job long enough (100,000 env steps) to be running when the suite is killed.
+    suite = subprocess.Popen(
+        [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--methods", "qtopt", "--conditions",
+         "demos100", "--seeds", "1", "--budget", "100000", "--no-progress", "--out", str(tmp_path)],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while time.monotonic() < deadline and not workers:
+        workers = [pid for pid in children(suite.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        time.sleep(0.5)
+    assert workers, "the suite started no worker process"
+    time.sleep(5)  # the worker is inside its job now
+    suite.send_signal(signal.SIGTERM)  # the suite alone, as `kill PID` does: its workers are orphaned
+    suite.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and any(alive(pid) for pid in workers):
+        time.sleep(0.5)
+    leftover = [pid for pid in workers if alive(pid)]
+    for pid in leftover:
+        os.kill(pid, signal.SIGKILL)
+    assert not leftover, "a worker of the killed suite kept running its job"
+    assert not list((tmp_path / "jobs").glob("*.json"))  # and wrote no job file

@@ -41,6 +41,7 @@ import dataclasses
 import json
 import math
 import os
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterable
@@ -666,15 +667,35 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
     plt.close(fig)
 
 
-def _worker_init() -> None:
+def exit_when_orphaned(parent: int, poll_s: float = 2.0) -> None:
+    """End this process once ``parent`` (the suite that started it) is gone.
+
+    A worker of a killed suite would otherwise finish its job and write its file, beside the rerun
+    of the same job. No-op where ``parent`` is not this process's parent.
+    """
+    if os.getppid() != parent:
+        return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-when-orphaned", daemon=True).start()
+
+
+def _worker_init(parent: int) -> None:
     th.set_num_threads(1)
     os.environ["OMP_NUM_THREADS"] = "1"
+    exit_when_orphaned(parent)
 
 
 def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress: bool,
               on_done: Callable[[Job, BaseException | None], None], save_models: bool = False) -> None:  # fmt: skip
     """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on."""
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))  # fmt: skip
+    with pool:
         futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None, save_models): job
                    for i, job in enumerate(jobs)}  # fmt: skip
         for future in as_completed(futures):
