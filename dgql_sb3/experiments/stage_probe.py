@@ -143,13 +143,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {name:28s} {np.mean(values):6.3f}  (std {np.std(values):.3f})")
     if args.by_object:
         print("  by the object under the gripper at the start: starts, Q(greedy), success: greedy")
-        targets = np.array(target_objects)
-        for index, spec in enumerate(OBJECT_SPECS):
-            chosen = targets == index
-            if chosen.any():
-                q = np.mean(np.array(rows["Q(greedy)"])[chosen])
-                success = np.mean(np.array(rows["success: greedy"])[chosen])
-                print(f"    {spec.name:12s} {int(chosen.sum()):4d}  {q:6.3f}  {success:6.3f}")
+        _print_by_object(target_objects, [rows["Q(greedy)"], rows["success: greedy"]])
     own = (model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations)
     held_out_env: gym.Env | None = None
     if args.held_out > 0:
@@ -168,7 +162,12 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  true start, {args.held_out} held-out scenes from seed {args.scene_start:,}, CEM {setting}  "
                   f"{np.mean(successes):6.3f}")  # fmt: skip
             if setting == own and args.by_object:
-                _print_by_object(held_out_env, scenes, successes)
+                targets = []
+                for seed in scenes:
+                    held_out_env.reset(seed=seed)
+                    targets.append(held_out_env.unwrapped.nearest_object())  # type: ignore[attr-defined]
+                print("  true start by the object under the gripper at the start: scenes, success: greedy")
+                _print_by_object(targets, [successes])
             if setting == own:
                 failures = [seed for seed, success in zip(scenes, successes) if success < 1][: args.trace_failures]
                 for seed in failures:
@@ -189,17 +188,13 @@ def _cem_setting(text: str) -> tuple[int, int, int]:
     return samples, elites, iterations
 
 
-def _print_by_object(env: gym.Env, scenes: list[int], successes: list[float]) -> None:
-    """True-start success split by the object nearest under the gripper at the start."""
-    targets = []
-    for seed in scenes:
-        env.reset(seed=seed)
-        targets.append(env.unwrapped.nearest_object())  # type: ignore[attr-defined]
-    print("  true start by the object under the gripper at the start: scenes, success: greedy")
+def _print_by_object(targets: list[int], columns: list[list[float]]) -> None:
+    """One row per object (index into ``OBJECT_SPECS``) in ``targets``: its count and each column's mean."""
     for index, spec in enumerate(OBJECT_SPECS):
         chosen = np.array(targets) == index
         if chosen.any():
-            print(f"    {spec.name:12s} {int(chosen.sum()):4d}  {np.mean(np.array(successes)[chosen]):6.3f}")
+            means = "".join(f"  {np.mean(np.array(column)[chosen]):6.3f}" for column in columns)
+            print(f"    {spec.name:12s} {int(chosen.sum()):4d}{means}")
 
 
 def greedy_success(model: QTOpt, env: gym.Env, seed: int) -> float:
