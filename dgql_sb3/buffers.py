@@ -359,16 +359,21 @@ class DemoLearnerMixin:
             self.demos if isinstance(self.demos, DemoTransitions)
             else demo_transitions(self.demos, self.demo_env_id, self.demo_env_kwargs)
         )  # fmt: skip
-        # Behind a training VecNormalize, the demos' observations count in its statistics before
-        # any gradient step on them: offline pre-training would otherwise see raw inputs
-        # "normalized" by statistics of one reset observation.
+        self._count_in_normalizer(transitions)
+        self.num_demo_transitions = add_demos_to_buffer(self.replay_buffer, transitions)
+        self._demos_added = True
+
+    def _count_in_normalizer(self, transitions: DemoTransitions) -> None:
+        """Behind a training VecNormalize, the demos' observations count in its statistics.
+
+        Before any gradient step on them: offline pre-training would otherwise see raw inputs
+        "normalized" by statistics of one reset observation (or of none).
+        """
         vec_normalize = getattr(self, "_vec_normalize_env", None)
         if vec_normalize is not None and vec_normalize.training and vec_normalize.norm_obs:
             if not isinstance(transitions.observations, np.ndarray):
                 raise TypeError("VecNormalize statistics from demos need array observations (not dicts)")
             vec_normalize.obs_rms.update(np.concatenate([transitions.observations, transitions.next_observations]))
-        self.num_demo_transitions = add_demos_to_buffer(self.replay_buffer, transitions)
-        self._demos_added = True
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]

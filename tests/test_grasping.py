@@ -277,3 +277,14 @@ def test_the_workers_of_a_killed_suite_stop_instead_of_finishing_their_jobs(tmp_
         os.kill(pid, signal.SIGKILL)
     assert not leftover, "a worker of the killed suite kept running its job"
     assert not list((tmp_path / "jobs").glob("*.json"))  # and wrote no job file
+
+
+def test_a_worker_whose_suite_died_before_it_started_ends_at_once() -> None:
+    """The race the watcher alone misses: the suite killed between spawning a worker and its initializer."""
+    code = "import os, sys; from dgql_sb3.experiments.grasping import exit_when_orphaned; "
+    orphan = subprocess.run([sys.executable, "-c", code + "exit_when_orphaned(os.getppid() + 1); print('ran its job')"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert orphan.returncode == 1 and "ran its job" not in orphan.stdout
+    child = subprocess.run([sys.executable, "-c", code + "exit_when_orphaned(os.getppid()); print('ran its job')"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert child.returncode == 0 and "ran its job" in child.stdout

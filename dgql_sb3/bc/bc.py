@@ -109,6 +109,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         if self.demos is None:
             raise ValueError("BC needs demos=... (a demo set or the path of one) to learn from")
         transitions = demo_transitions(self.demos, self.demo_env_id, self.demo_env_kwargs)
+        self._count_in_normalizer(transitions)
         self.replay_buffer = ReplayBuffer(
             len(transitions) + 1, self.observation_space, self.action_space, device=self.device, n_envs=1
         )

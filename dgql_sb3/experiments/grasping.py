@@ -58,7 +58,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from tqdm import tqdm
 
 import dgql_envs
@@ -71,7 +71,7 @@ from dgql_sb3.experiments.bingrasp_run import (
     true_start_success,
     write_json_atomically,
 )
-from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
+from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, model_kwargs, normalize_kwargs, read_hyperparams
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
 CONDITIONS = ("demos100", "demos1000", "scenes100", "demos200", "demos2000", "demos20000")
@@ -294,9 +294,9 @@ def demo_path(preset: Preset, condition: str, cache: Path) -> Path:
     return path
 
 
-def hyperparams(preset: Preset, algo: str, env_id: str) -> dict[str, Any]:
-    """The YAML entry, with the preset's overrides (tests only) applied to the keys the entry has."""
-    entry = read_hyperparams(algo, env_id)
+def hyperparams(preset: Preset, algo: str, env_id: str, folder: Path = HYPERPARAMS_DIR) -> dict[str, Any]:
+    """The YAML entry (of ``folder``'s files), with the preset's overrides (tests only) applied to the keys it has."""
+    entry = read_hyperparams(algo, env_id, folder)
     for key in ("batch_size", "learning_starts", "buffer_size", "offline_steps"):
         if getattr(preset, key) is not None and key in entry:
             entry[key] = getattr(preset, key)
@@ -323,7 +323,7 @@ METHOD_ENTRIES: dict[str, tuple[tuple[str, str], ...]] = {
 }
 
 
-def job_hyperparams(job: Job, preset: Preset) -> dict[str, Any]:
+def job_hyperparams(job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> dict[str, Any]:
     """Every YAML entry a job reads (with the preset's overrides), as it reads back from a job file.
 
     Stored in the job file; a finished job whose entries have changed since is not skipped silently.
@@ -331,11 +331,11 @@ def job_hyperparams(job: Job, preset: Preset) -> dict[str, Any]:
     entries = {}
     for algo, which in METHOD_ENTRIES[job.method]:
         env_id = preset.plain_id if which == "plain" else preset.replay_id
-        entries[f"{algo}.yml {env_id}"] = hyperparams(preset, algo, env_id)
+        entries[f"{algo}.yml {env_id}"] = hyperparams(preset, algo, env_id, folder)
     return json.loads(json.dumps(entries, default=str))  # type: ignore[no-any-return]
 
 
-def observation_kwargs(preset: Preset) -> dict[str, Any]:
+def observation_kwargs(preset: Preset, folder: Path = HYPERPARAMS_DIR) -> dict[str, Any]:
     """The env kwargs of the observation every method gets: those of ``qtopt.yml``'s plain entry.
 
     Every env a job makes gets them (training, true-start evaluation, the demos' observations, the
@@ -344,10 +344,10 @@ def observation_kwargs(preset: Preset) -> dict[str, Any]:
     Raises:
         ValueError: an entry the suite reads sets other env kwargs (the curriculum's aside).
     """
-    reference = dict(hyperparams(preset, "qtopt", preset.plain_id).get("env_kwargs", {}))
+    reference = dict(hyperparams(preset, "qtopt", preset.plain_id, folder).get("env_kwargs", {}))
     for algo, which in sorted({entry for entries in METHOD_ENTRIES.values() for entry in entries}):
         env_id = preset.plain_id if which == "plain" else preset.replay_id
-        kwargs = hyperparams(preset, algo, env_id).get("env_kwargs", {})
+        kwargs = hyperparams(preset, algo, env_id, folder).get("env_kwargs", {})
         seen = {key: value for key, value in kwargs.items() if key not in CURRICULUM_KWARGS}
         if seen != reference:
             raise ValueError(
@@ -357,10 +357,10 @@ def observation_kwargs(preset: Preset) -> dict[str, Any]:
     return reference
 
 
-def check_finished_job(path: Path, job: Job, preset: Preset) -> None:
+def check_finished_job(path: Path, job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> None:
     """Raise unless the finished job at ``path`` is valid and ran this preset with today's YAML entries."""
     result = load_job_result(path, preset)
-    if result.get("hyperparams") != job_hyperparams(job, preset):
+    if result.get("hyperparams") != job_hyperparams(job, preset, folder):
         raise ValueError(
             f"{path} was trained with other hyperparameters than hyperparams/*.yml gives now "
             f"(recorded: {result.get('hyperparams', 'none, an older job file')}); delete it to rerun the job "
@@ -417,27 +417,37 @@ class JobRecorder(BaseCallback):
         return env_steps < self.budget
 
 
-def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None,
-            save_models: bool = False) -> dict[str, Any]:  # fmt: skip
+def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
+            folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
 
     With ``save_models``, the final model also goes to ``out/models/<job>.zip`` (its VecNormalize
     statistics beside it as ``<job>.vecnormalize.pkl``): the policy the last true-start check measured.
+    ``folder`` holds the YAML files to read, ``scene_seeds`` the true-start scenes instead of the
+    held-out ones (both for tuning: :mod:`dgql_sb3.experiments.grasping_tuning`).
     """
     th.set_num_threads(1)
     start, cpu_start = time.perf_counter(), time.process_time()
-    seeds = held_out_seeds(preset)
+    seeds = held_out_seeds(preset) if scene_seeds is None else list(scene_seeds)
     demos = demo_path(preset, job.condition, out / "jobs" / ".demos")
     num_demos = len(dgql_envs.load_demos(demos).demos)
-    observation = observation_kwargs(preset)
+    observation = observation_kwargs(preset, folder)
     eval_env = gym.make(preset.plain_id, **observation)
     bar = tqdm(total=preset.budget, desc=job.name, position=bar_position, leave=False,
                disable=bar_position is None, unit="step")  # fmt: skip
     offline_steps = 0
     algo_cls: type[OffPolicyAlgorithm]
     if job.method in ("bc", "guide"):
-        entry = hyperparams(preset, "bc", preset.plain_id)
-        bc = BC(entry["policy"], gym.make(preset.plain_id, **observation), demos=demos, seed=job.seed,
+        entry = hyperparams(preset, "bc", preset.plain_id, folder)
+        plain_env = gym.make(preset.plain_id, **observation)
+        bc_env: Any = plain_env
+        bc_normalize = normalize_kwargs(entry)
+        if bc_normalize is not None:  # statistics of the demos' observations (DemoLearnerMixin), then frozen
+            if job.method == "guide":
+                raise ValueError("bc.yml normalizes, but the BC guide (DGQL/Guided-v0) loads the clone without "
+                                 "VecNormalize statistics; remove `normalize` from bc.yml for the guide")
+            bc_env = VecNormalize(DummyVecEnv([lambda: plain_env]), **bc_normalize)
+        bc = BC(entry["policy"], bc_env, demos=demos, seed=job.seed,
                 device=preset.device, demo_env_id=preset.plain_id, demo_env_kwargs=observation,
                 **model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id")))  # fmt: skip
         offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
@@ -449,12 +459,14 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         stage_curve: list[list[float]] = []
         if save_models:
             bc.save(out / "models" / f"{job.name}.zip")
+            if isinstance(bc_env, VecNormalize):
+                bc_env.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
     else:
         if job.method == "guide":
             guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
             bc.save(guide_path)
-            dgql_entry = hyperparams(preset, "qtopt", preset.replay_id)
-            entry = {**hyperparams(preset, "qtopt", preset.plain_id), "callback": dgql_entry["callback"]}
+            dgql_entry = hyperparams(preset, "qtopt", preset.replay_id, folder)
+            entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": dgql_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
             horizon = math.ceil(float(np.mean(lengths)))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
@@ -463,12 +475,12 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
         elif job.method in ("dgql", "sac"):
-            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id)
+            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id, folder)
             env_id, env_kwargs = preset.replay_id, {**entry.get("env_kwargs", {}), "demos": str(demos)}
             algo_cls = QTOpt if job.method == "dgql" else SAC
         else:
             algo = {"qtopt": "qtopt", "cql": "cql_qtopt", "awac": "awac"}[job.method]
-            entry = hyperparams(preset, algo, preset.plain_id)
+            entry = hyperparams(preset, algo, preset.plain_id, folder)
             if job.method != "qtopt":
                 entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id, "demo_env_kwargs": observation}
             env_id, env_kwargs = preset.plain_id, dict(observation)
@@ -515,8 +527,10 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
         "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
         "cpu_s": round(time.process_time() - cpu_start, 1),
-        "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset), "version": RESULT_VERSION,
+        "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder), "version": RESULT_VERSION,
     }  # fmt: skip
+    if scene_seeds is not None:  # not the held-out scenes: say which
+        result["true_start_scenes"] = [seeds[0], len(seeds)]
     write_json_atomically(out / "jobs" / f"{job.name}.json", result)
     return result
 
@@ -671,10 +685,11 @@ def exit_when_orphaned(parent: int, poll_s: float = 2.0) -> None:
     """End this process once ``parent`` (the suite that started it) is gone.
 
     A worker of a killed suite would otherwise finish its job and write its file, beside the rerun
-    of the same job. No-op where ``parent`` is not this process's parent.
+    of the same job. A worker whose suite died before it started (its parent is already another
+    process) ends at once.
     """
     if os.getppid() != parent:
-        return
+        os._exit(1)
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -691,13 +706,17 @@ def _worker_init(parent: int) -> None:
 
 
 def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress: bool,
-              on_done: Callable[[Job, BaseException | None], None], save_models: bool = False) -> None:  # fmt: skip
-    """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on."""
+              on_done: Callable[[Job, BaseException | None], None], save_models: bool = False,
+              **job_kwargs: Any) -> None:  # fmt: skip
+    """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on.
+
+    ``job_kwargs`` go to every :func:`run_job` (``folder``, ``scene_seeds``).
+    """
     pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
                                initargs=(os.getpid(),))  # fmt: skip
     with pool:
-        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None, save_models): job
-                   for i, job in enumerate(jobs)}  # fmt: skip
+        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None, save_models,
+                               **job_kwargs): job for i, job in enumerate(jobs)}  # fmt: skip
         for future in as_completed(futures):
             on_done(futures[future], future.exception())
 

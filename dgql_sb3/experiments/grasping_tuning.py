@@ -1,0 +1,216 @@
+"""Tuning a method of the grasping comparison on validation scenes, one variant of its YAML at a time.
+
+``python -m dgql_sb3.experiments.grasping_tuning --method bc --variant lr1e-3 --set learning_rate=0.001``
+runs the method as the suite does (:func:`dgql_sb3.experiments.grasping.run_job`: the same preset,
+budget, demos and accounting), with its ``hyperparams/<algo>.yml`` entry changed by the ``--set``
+items, and measures true-start success on **validation scenes** (seeds from 2,000,000 on), never on
+the held-out scenes the suite reports (from 1,000,000). So every method can get the same tuning
+budget, chosen without looking at the reported scenes.
+
+Files under ``--out`` (default ``docs/grasping/tuning``):
+
+* ``<method>/<variant>/hyperparams/*.yml``: the YAML files the variant ran with (the method's
+  entry changed, everything else as in ``hyperparams/``), ``variant.json`` (its ``--set`` items),
+  ``jobs/<job>.json`` (the suite's job files, with ``true_start_scenes``: [first seed, count]).
+* ``tuning.md``: every variant of every method, its validation success (mean ± std over seeds).
+
+Like the suite, a rerun skips finished jobs; a variant name stands for one set of ``--set`` items
+(rerunning it with others is refused). ``--set`` takes ``KEY=VALUE`` and ``env_kwargs.KEY=VALUE``
+items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs="dict(net_arch=[64])"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+import dgql_envs
+from dgql_sb3.experiments import grasping
+from dgql_sb3.experiments.bingrasp_run import write_json_atomically
+from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, apply_overrides
+
+#: Validation scenes start here: past the held-out scenes (from 1,000,000) and every demo's scene.
+VALIDATION_SEED_START = 2_000_000
+
+
+@dataclasses.dataclass
+class Args:
+    method: str = "bc"
+    variant: str = "default"
+    set: tuple[str, ...] = ()
+    preset: str = "cpu"
+    quick: bool = False
+    condition: str = "demos100"
+    seeds: int = 1
+    scenes: int | None = None  # None: the preset's true-start scene count
+    scene_start: int = VALIDATION_SEED_START
+    budget: int | None = None
+    workers: int = 1
+    out: Path = Path("docs/grasping/tuning")
+    report_only: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    defaults = Args()
+    parser.add_argument("--method", choices=grasping.METHODS, default=defaults.method, help="the method to tune")
+    parser.add_argument("--variant", default=defaults.variant,
+                        help="name of this variant (a folder name; 'default': no --set items)")  # fmt: skip
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs)")  # fmt: skip
+    parser.add_argument("--preset", choices=("cpu", "paper"), default=defaults.preset, help="the suite's preset")
+    parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
+    parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
+                        help="the demo set (condition of the suite) to tune on")  # fmt: skip
+    parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of the variant")
+    parser.add_argument("--scenes", type=int, default=None,
+                        help="validation scenes per true-start check (default: the preset's count)")  # fmt: skip
+    parser.add_argument("--scene-start", type=int, default=defaults.scene_start,
+                        help="first validation scene seed (must miss the held-out and the demo scenes)")  # fmt: skip
+    parser.add_argument("--budget", type=int, default=None,
+                        help="env steps per job instead of the preset's (a screening budget: say so)")  # fmt: skip
+    parser.add_argument("--workers", type=int, default=defaults.workers, help="local worker processes")
+    parser.add_argument("--out", type=Path, default=defaults.out, help="tuning folder (default docs/grasping/tuning)")
+    parser.add_argument("--report-only", action="store_true", help="rebuild tuning.md without running jobs")
+    parsed = vars(parser.parse_args(argv))
+    args = Args(**{**parsed, "set": tuple(parsed["set"])})
+    if args.quick and parsed["out"] == defaults.out:
+        parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
+    if args.seeds < 1 or args.workers < 1 or (args.scenes is not None and args.scenes < 1):
+        parser.error("--seeds, --workers and --scenes must be >= 1")
+    if args.budget is not None and args.budget < 1:
+        parser.error("--budget must be >= 1")
+    if args.variant == "default" and args.set:
+        parser.error("the variant 'default' is the YAML as it is: name a variant for --set items")
+    if not args.variant or "/" in args.variant or args.variant.startswith("."):
+        parser.error(f"--variant must be a plain folder name, got {args.variant!r}")
+    return args
+
+
+def validation_seeds(preset: grasping.Preset, start: int, count: int) -> list[int]:
+    """``count`` scene seeds from ``start``; raises if one is a held-out scene or a shipped demo's scene."""
+    seeds = list(range(start, start + count))
+    held_out = set(grasping.held_out_seeds(preset))
+    names = sorted(set(grasping.DEMO_FILES.values()))
+    demo_seeds = {d.reset_seed for name in names if grasping.is_shipped(name)
+                  for d in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}  # fmt: skip
+    shared = sorted((held_out | demo_seeds).intersection(seeds))
+    if shared:
+        raise ValueError(f"validation scenes {shared[:5]} are held-out or demo scenes; choose another --scene-start")
+    return seeds
+
+
+def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset, items: tuple[str, ...]) -> None:
+    """``hyperparams/*.yml`` copied into ``folder``, the method's own entry changed by ``items`` (all or nothing).
+
+    Raises:
+        ValueError: an item is not ``KEY=VALUE``, or the variant changes the observation of the comparison.
+    """
+    tmp = folder.with_name(f".{folder.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(HYPERPARAMS_DIR, tmp, ignore=shutil.ignore_patterns("*.py", "__pycache__"))
+    try:
+        algo, which = grasping.METHOD_ENTRIES[method][0]
+        env_id = preset.plain_id if which == "plain" else preset.replay_id
+        path = tmp / f"{algo}.yml"
+        entries = yaml.safe_load(path.read_text())
+        if env_id not in entries:
+            raise KeyError(f"{path.name} has no entry for {env_id!r}")
+        entries[env_id] = apply_overrides(entries[env_id], list(items))
+        path.write_text(yaml.safe_dump(entries, sort_keys=False))
+        grasping.observation_kwargs(preset, tmp)  # a variant must not change what the methods see
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(folder, ignore_errors=True)
+    tmp.rename(folder)
+
+
+def write_report(out: Path) -> list[dict[str, Any]]:
+    """``out/tuning.md``: a row per (method, variant) with its validation success over seeds."""
+    rows = []
+    for record in sorted(out.glob("*/*/variant.json")):
+        variant = json.loads(record.read_text())
+        runs = [grasping.load_job_result(p) for p in sorted((record.parent / "jobs").glob("*.json"))]
+        if not runs:
+            continue
+        finals = [r["final_success"] for r in runs]
+        lasts = [float(np.mean([s for _steps, s in r["curve"][-grasping.LAST_CHECKS :]])) for r in runs]
+        rows.append({**variant, "seeds": len(runs), "final": finals, "last": lasts,
+                     "budget": runs[0]["preset"]["budget"], "scenes": runs[0].get("true_start_scenes"),
+                     "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs]))})  # fmt: skip
+    lines = [
+        "# Tuning on validation scenes", "",
+        "True-start success on validation scenes (seeds from 2,000,000: neither the held-out scenes the suite "
+        "reports nor demo scenes) at the end of each job, mean ± std over seeds, and the mean of the last "
+        f"{grasping.LAST_CHECKS} checks. Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
+        "each variant's YAML is in `<method>/<variant>/hyperparams/`.", "",
+        "| method | variant | changes | condition | seeds | budget (env steps) | scenes | success | "
+        f"last {grasping.LAST_CHECKS} checks | CPU-s/job |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for row in rows:
+        changes = ", ".join(f"`{item}`" for item in row["set"]) or "(the YAML as it is)"
+        scenes = "-" if row["scenes"] is None else f"{row['scenes'][1]} from {row['scenes'][0]:,}"
+        lines.append(
+            f"| {row['method']} | {row['variant']} | {changes} | {row['condition']} | {row['seeds']} | "
+            f"{row['budget']:,} | {scenes} | {np.mean(row['final']):.2f} ± {np.std(row['final']):.2f} | "
+            f"{np.mean(row['last']):.2f} ± {np.std(row['last']):.2f} | {row['cpu_s']:,.0f} |"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tuning.md").write_text("\n".join(lines) + "\n")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    args = parse_args(argv)
+    preset = grasping.PRESETS["quick" if args.quick else args.preset]
+    if args.budget is not None:
+        preset = dataclasses.replace(preset, budget=args.budget)
+    if args.report_only:
+        return write_report(args.out)
+    if args.condition not in preset.conditions:
+        raise SystemExit(f"preset {preset.name} has no condition {args.condition}; its conditions: {preset.conditions}")
+    seeds = validation_seeds(preset, args.scene_start, args.scenes or preset.true_start_episodes)
+    folder = args.out / args.method / args.variant
+    variant = {"method": args.method, "variant": args.variant, "set": list(args.set), "condition": args.condition}
+    record = folder / "variant.json"
+    if record.is_file() and json.loads(record.read_text()) != variant:
+        raise SystemExit(f"{record} is the variant {json.loads(record.read_text())}, not {variant}: "
+                         "give these --set items another --variant name (or delete the folder)")  # fmt: skip
+    if not record.is_file():
+        write_variant_hyperparams(folder / "hyperparams", args.method, preset, args.set)
+        write_json_atomically(record, variant)
+    yaml_folder = folder / "hyperparams"
+    jobs = [grasping.Job(args.method, args.condition, seed) for seed in range(args.seeds)]
+    done = [job for job in jobs if (folder / "jobs" / f"{job.name}.json").is_file()]
+    for job in done:
+        grasping.check_finished_job(folder / "jobs" / f"{job.name}.json", job, preset, yaml_folder)
+    todo = [job for job in jobs if job not in done]
+    print(f"{args.method} {args.variant}: {len(done)} of {len(jobs)} jobs finished (skipped), {len(todo)} to run")
+    failed = []
+
+    def on_done(job: grasping.Job, error: BaseException | None) -> None:
+        if error is not None:
+            failed.append(job)
+            print(f"{job.name} failed: {error!r}", file=sys.stderr, flush=True)
+
+    if todo:
+        grasping.run_local(todo, preset, folder, args.workers, False, on_done, folder=yaml_folder, scene_seeds=seeds)
+    rows = write_report(args.out)
+    print(f"wrote {args.out / 'tuning.md'} ({len(rows)} variants)")
+    if failed:
+        raise SystemExit(f"{len(failed)} jobs failed: {', '.join(job.name for job in failed)}; rerun to retry them")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

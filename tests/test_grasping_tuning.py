@@ -1,0 +1,94 @@
+"""Tuning on validation scenes: a variant's YAML, its jobs on scenes that are neither held-out nor demo scenes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("dgql_envs.bingrasp._robosuite")  # robosuite, quietly; skips without the robot extra
+
+from dgql_sb3 import BC  # noqa: E402
+from dgql_sb3.experiments import grasping, grasping_tuning  # noqa: E402
+
+pytestmark = pytest.mark.robot
+QUICK = grasping.PRESETS["quick"]
+NORMALIZE = "normalize={'norm_obs': True, 'norm_reward': False}"
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A BC variant (normalized, another learning rate) and the default, 2 and 1 seeds, quick preset."""
+    out = tmp_path_factory.mktemp("tuning")
+    common = ["--quick", "--out", str(out), "--method", "bc", "--scenes", "3"]
+    grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002", "--seeds", "2"])
+    grasping_tuning.main([*common, "--variant", "default"])
+    return out
+
+
+def test_a_variant_runs_with_its_yaml_on_validation_scenes(tuned: Path) -> None:
+    folder = tuned / "bc" / "norm"
+    entry = yaml.safe_load((folder / "hyperparams" / "bc.yml").read_text())[QUICK.plain_id]
+    assert entry["learning_rate"] == 0.002 and entry["normalize"] == {"norm_obs": True, "norm_reward": False}
+    # Only the method's own entry changed: the other files are the shipped ones.
+    shipped = yaml.safe_load((grasping.HYPERPARAMS_DIR / "qtopt.yml").read_text())
+    assert yaml.safe_load((folder / "hyperparams" / "qtopt.yml").read_text()) == shipped
+    for seed in (0, 1):
+        result = grasping.load_job_result(folder / "jobs" / f"bc__demos100__seed{seed}.json", QUICK)
+        assert result["true_start_scenes"] == [grasping_tuning.VALIDATION_SEED_START, 3]
+        assert result["hyperparams"][f"bc.yml {QUICK.plain_id}"]["learning_rate"] == 0.002
+    default = json.loads((tuned / "bc" / "default" / "jobs" / "bc__demos100__seed0.json").read_text())
+    assert default["hyperparams"] == grasping.job_hyperparams(grasping.Job("bc", "demos100", 0), QUICK)
+
+
+def test_the_report_lists_every_variant_with_its_changes(tuned: Path) -> None:
+    report = (tuned / "tuning.md").read_text()
+    rows = [line for line in report.splitlines() if line.startswith("| bc |")]
+    assert len(rows) == 2
+    default, norm = sorted(rows)  # "default" < "norm"
+    assert "(the YAML as it is)" in default and "| 1 |" in default
+    assert "`learning_rate=0.002`" in norm and "| 2 |" in norm and "3 from 2,000,000" in norm
+
+
+def test_a_normalized_clone_learns_on_the_statistics_of_its_demos(tuned: Path, tmp_path: Path) -> None:
+    """BC behind VecNormalize (the `normalize` key): the demos' observations set the statistics."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    demos = tuned / "bc" / "norm" / "jobs" / ".demos" / "first4_bingrasp_100.npz"
+    env = VecNormalize(make_vec_env(QUICK.plain_id, env_kwargs={"object_centric": True}), norm_reward=False)
+    bc = BC("MlpPolicy", env, demos=demos, demo_env_id=QUICK.plain_id, demo_env_kwargs={"object_centric": True})
+    bc.pretrain(2)
+    observations = bc.replay_buffer.observations[: bc.num_demo_transitions, 0]
+    assert env.obs_rms.count > len(observations)
+    assert np.allclose(env.obs_rms.mean, observations.mean(axis=0), atol=0.05 * observations.std() + 1e-6)
+
+
+def test_rerunning_a_variant_skips_it_and_other_changes_need_another_name(tuned: Path, capsys) -> None:
+    common = ["--quick", "--out", str(tuned), "--method", "bc", "--scenes", "3"]
+    grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002", "--seeds", "2"])
+    assert "bc norm: 2 of 2 jobs finished (skipped), 0 to run" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="give these --set items another --variant name"):
+        grasping_tuning.main([*common, "--variant", "norm", "--set", "learning_rate=0.1"])
+
+
+def test_validation_scenes_miss_the_held_out_and_the_demo_scenes() -> None:
+    seeds = grasping_tuning.validation_seeds(QUICK, grasping_tuning.VALIDATION_SEED_START, 5)
+    assert seeds == list(range(2_000_000, 2_000_005))
+    with pytest.raises(ValueError, match="held-out or demo scenes"):
+        grasping_tuning.validation_seeds(QUICK, grasping.HELD_OUT_SEED_START, 3)
+    with pytest.raises(ValueError, match="held-out or demo scenes"):
+        grasping_tuning.validation_seeds(QUICK, 0, 3)  # the first demos' scenes
+
+
+def test_bad_variants_are_refused(tmp_path: Path) -> None:
+    common = ["--quick", "--out", str(tmp_path), "--method", "bc"]
+    with pytest.raises(SystemExit):  # argparse: the default variant is the YAML as it is
+        grasping_tuning.main([*common, "--set", "learning_rate=0.1"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        grasping_tuning.main([*common, "--variant", "broken", "--set", "learning_rate"])
+    with pytest.raises(ValueError, match="must see the observation"):  # a variant may not change the observation
+        grasping_tuning.main([*common, "--variant", "raw", "--set", "env_kwargs.object_centric=false"])
