@@ -18,13 +18,13 @@ pytestmark = pytest.mark.robot
 
 def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
     out = tmp_path / "run"
-    bingrasp_run.main(
-        ["--minutes", "0.15", "--true-start-every", "100", "--true-start-episodes", "1", "--out", str(out)]
-    )
+    # 150 policy steps (the entry's n_timesteps caps them), not a wall-clock budget: as long on a busy machine.
+    bingrasp_run.main(["--minutes", "10", "--set", "n_timesteps=150", "--true-start-every", "100",
+                       "--true-start-episodes", "1", "--out", str(out)])  # fmt: skip
     result = json.loads(out.with_suffix(".json").read_text())
     entry = read_hyperparams("qtopt", "DGQL/BinGraspStateReplay-v0")
     assert result["num_stages"] == entry["env_kwargs"]["num_stages"] and result["settings"]["n_envs"] == entry["n_envs"]
-    assert result["policy_steps"] > 0 and result["replay_steps"] > 0
+    assert result["policy_steps"] == 150 and result["replay_steps"] > 0
     assert [record["policy_steps"] for record in result["true_start"]][:2] == [1, 100]
     assert result["true_start_eval_steps"] >= len(result["true_start"])  # at least one step per evaluated scene
     demo_seeds = {d.reset_seed for d in dgql_envs.load_demos(dgql_envs.shipped_demos("bingrasp_1000.npz"))}
