@@ -64,6 +64,32 @@ def load_guide(
     return cls.load(path, device=device)  # type: ignore[no-any-return]
 
 
+class NormalizedGuide:
+    """A guide trained behind SB3's ``VecNormalize``: its saved statistics (frozen) normalize what it sees.
+
+    Args:
+        guide: the guide policy.
+        statistics: the ``VecNormalize`` file saved with it (``VecNormalize.save``).
+
+    Raises:
+        TypeError: the file holds no ``VecNormalize`` statistics.
+    """
+
+    def __init__(self, guide: GuidePolicy, statistics: str | os.PathLike[str]) -> None:
+        import pickle
+
+        with open(statistics, "rb") as handle:
+            self.vec_normalize = pickle.load(handle)  # noqa: S301 (a file VecNormalize.save wrote)
+        if not callable(getattr(self.vec_normalize, "normalize_obs", None)):
+            raise TypeError(f"{statistics} holds a {type(self.vec_normalize).__name__}, not VecNormalize statistics")
+        self.guide = guide
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
+    ) -> tuple[Any, Any]:
+        return self.guide.predict(self.vec_normalize.normalize_obs(observation), state, episode_start, deterministic)
+
+
 def measure_guide_horizon(
     env: gym.Env[Any, Any], guide: GuidePolicy, n_episodes: int = 10, seed: int = 0, max_steps: int = 1000
 ) -> int:
@@ -200,6 +226,7 @@ def make_guide_env(
     num_stages: int | None = None,
     deterministic_guide: bool = True,
     max_episode_steps: int | None = None,
+    guide_normalization: str | os.PathLike[str] | None = None,
     **env_kwargs: Any,
 ) -> gym.Env[Any, Any]:
     """Any registered id with the guide-policy curriculum; the id's ``TimeLimit`` moved outside.
@@ -216,11 +243,14 @@ def make_guide_env(
         num_stages: ``K``; ``None``: ``h + 1``.
         deterministic_guide: the guide takes its deterministic actions.
         max_episode_steps: time limit of the learner's part; ``None``: the id's.
+        guide_normalization: the ``VecNormalize`` statistics the guide trained with (a saved file),
+            so the guide sees normalized observations (:class:`NormalizedGuide`); the learner's
+            observations are left as they are.
         **env_kwargs: forwarded to ``gym.make(env_id, ...)``.
     """
     if isinstance(guide, (str, os.PathLike)):
         guide = load_guide(guide, guide_algo)
-    policy: GuidePolicy = guide
+    policy: GuidePolicy = guide if guide_normalization is None else NormalizedGuide(guide, guide_normalization)
 
     def wrap(inner: gym.Env[Any, Any]) -> CurriculumStages:
         return GuidePolicyCurriculum(

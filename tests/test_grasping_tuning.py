@@ -92,3 +92,14 @@ def test_bad_variants_are_refused(tmp_path: Path) -> None:
         grasping_tuning.main([*common, "--variant", "broken", "--set", "learning_rate"])
     with pytest.raises(ValueError, match="must see the observation"):  # a variant may not change the observation
         grasping_tuning.main([*common, "--variant", "raw", "--set", "env_kwargs.object_centric=false"])
+
+
+def test_the_guide_of_a_normalized_clone_runs_with_the_clones_statistics(tmp_path: Path) -> None:
+    """A guide variant changes its clone's entry (bc.yml); a normalizing clone guides through its statistics."""
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "bc-norm", "--set",
+                          NORMALIZE, "--scenes", "2"])  # fmt: skip
+    folder = tmp_path / "guide" / "bc-norm"
+    result = grasping.load_job_result(folder / "jobs" / "guide__demos100__seed0.json", QUICK)
+    assert result["hyperparams"][f"bc.yml {QUICK.plain_id}"]["normalize"] == {"norm_obs": True, "norm_reward": False}
+    assert result["replay_steps"] > 0  # the guide rolled out
+    assert not list((folder / "jobs" / ".guides").iterdir())  # the guide and its statistics lived for the job only

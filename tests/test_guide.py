@@ -109,3 +109,29 @@ def test_registered_guided_id_lets_the_callback_rebuild_its_eval_env(tmp_path) -
     assert callback.stage < 19
     assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
     assert env.get_wrapper_attr("curriculum_stage") == callback.stage
+
+
+def test_a_normalized_guide_sees_observations_normalized_by_its_statistics(tmp_path) -> None:
+    import pickle
+
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from dgql_envs.guide import NormalizedGuide
+
+    statistics = VecNormalize(make_vec_env("CartPole-v1"), norm_reward=False)
+    statistics.obs_rms.mean, statistics.obs_rms.var = np.array([1.0, 2.0, 3.0, 4.0]), np.array([4.0, 4.0, 1.0, 1.0])
+    statistics.save(str(tmp_path / "statistics.pkl"))
+    seen = []
+
+    class Recorder:
+        def predict(self, obs, state=None, episode_start=None, deterministic=False):
+            seen.append((obs, deterministic))
+            return np.int64(0), None
+
+    guide = NormalizedGuide(Recorder(), tmp_path / "statistics.pkl")
+    guide.predict(np.array([3.0, 2.0, 3.0, 4.0]), deterministic=True)
+    assert np.allclose(seen[0][0], [1.0, 0.0, 0.0, 0.0], atol=1e-4) and seen[0][1] is True
+    (tmp_path / "other.pkl").write_bytes(pickle.dumps({"mean": 0.0}))
+    with pytest.raises(TypeError, match="not VecNormalize statistics"):
+        NormalizedGuide(Recorder(), tmp_path / "other.pkl")

@@ -443,9 +443,6 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         bc_env: Any = plain_env
         bc_normalize = normalize_kwargs(entry)
         if bc_normalize is not None:  # statistics of the demos' observations (DemoLearnerMixin), then frozen
-            if job.method == "guide":
-                raise ValueError("bc.yml normalizes, but the BC guide (DGQL/Guided-v0) loads the clone without "
-                                 "VecNormalize statistics; remove `normalize` from bc.yml for the guide")
             bc_env = VecNormalize(DummyVecEnv([lambda: plain_env]), **bc_normalize)
         bc = BC(entry["policy"], bc_env, demos=demos, seed=job.seed,
                 device=preset.device, demo_env_id=preset.plain_id, demo_env_kwargs=observation,
@@ -465,12 +462,17 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         if job.method == "guide":
             guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
             bc.save(guide_path)
+            guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
+            if isinstance(bc_env, VecNormalize):  # the guide sees what the clone learnt from
+                bc_env.save(str(guide_statistics))
             dgql_entry = hyperparams(preset, "qtopt", preset.replay_id, folder)
             entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": dgql_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
             horizon = math.ceil(float(np.mean(lengths)))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
                                           "guide_horizon": horizon, **observation}  # fmt: skip
+            if isinstance(bc_env, VecNormalize):
+                env_kwargs["guide_normalization"] = str(guide_statistics)
             if "num_stages" in dgql_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
@@ -518,6 +520,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         env.close()
         if job.method == "guide":
             guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
+            guide_statistics.unlink(missing_ok=True)
     bar.close()
     eval_env.close()
     result = {
