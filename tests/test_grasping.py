@@ -47,9 +47,9 @@ def test_saved_models_are_the_jobs_final_policies_and_the_stage_probe_reads_them
     models = suite / "models"
     jobs = grasping.suite_jobs(grasping.METHODS, QUICK.conditions, 1)
     assert sorted(path.stem for path in models.glob("*.zip")) == sorted(job.name for job in jobs)
-    # The RL entries normalize observations (BC's does not): their statistics are saved beside the model.
+    # The entries normalize observations (BC's from its demos' statistics): they are saved beside the model.
     assert (models / "dgql__demos100__seed0.vecnormalize.pkl").is_file()
-    assert not (models / "bc__demos100__seed0.vecnormalize.pkl").exists()
+    assert (models / "bc__demos100__seed0.vecnormalize.pkl").is_file()
     stage_probe.main([str(models / "dgql__demos100__seed0.zip"), "--stage", "0", "--episodes", "1", "--held-out", "2",
                       "--scene-start", "2000000", "--by-object", "--trace-failures", "2"])  # fmt: skip
     printed = capsys.readouterr().out
@@ -215,20 +215,20 @@ def test_an_unshipped_demo_set_is_recorded_once_and_its_scenes_checked(tmp_path:
         grasping.main(["--conditions", "demos20000", "--out", str(tmp_path)])
 
 
-def test_every_method_sees_the_same_observation(monkeypatch):
+def test_every_method_sees_the_same_observation(tmp_path: Path) -> None:
     """The plain QT-Opt entry's env kwargs (object-centric state) are every method's; a differing entry is refused."""
+    import shutil
+
+    import yaml
+
     assert grasping.observation_kwargs(QUICK) == {"object_centric": True}
-    real = grasping.hyperparams
-
-    def awac_without_them(preset, algo, env_id):
-        entry = real(preset, algo, env_id)
-        if algo == "awac":
-            entry["env_kwargs"] = {}
-        return entry
-
-    monkeypatch.setattr(grasping, "hyperparams", awac_without_them)
+    folder = tmp_path / "hyperparams"
+    shutil.copytree(grasping.HYPERPARAMS_DIR, folder)
+    entries = yaml.safe_load((folder / "awac.yml").read_text())
+    entries[QUICK.plain_id]["env_kwargs"] = {}
+    (folder / "awac.yml").write_text(yaml.safe_dump(entries))
     with pytest.raises(ValueError, match=r"awac.yml DGQL/BinGraspState-v0 sets env_kwargs \{\}, but every method"):
-        grasping.observation_kwargs(QUICK)
+        grasping.observation_kwargs(QUICK, folder)
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads parent pids from /proc (Linux)")

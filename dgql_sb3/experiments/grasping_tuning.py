@@ -153,7 +153,7 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         "reports nor demo scenes) at the end of each job, mean ± std over seeds, and the mean of the last "
         f"{grasping.LAST_CHECKS} checks. Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
         "each variant's YAML is in `<method>/<variant>/hyperparams/`.", "",
-        "| method | variant | changes | condition | seeds | budget (env steps) | scenes | success | "
+        "| method | variant | changes | condition | seeds | preset budget (env steps) | scenes | success | "
         f"last {grasping.LAST_CHECKS} checks | CPU-s/job |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
