@@ -3,7 +3,8 @@
 ``python -m dgql_sb3.experiments.grasping_tuning --method bc --variant lr1e-3 --set learning_rate=0.001``
 runs the method as the suite does (:func:`dgql_sb3.experiments.grasping.run_job`: the same preset,
 budget, demos and accounting), with its ``hyperparams/<algo>.yml`` entry changed by the ``--set``
-items, and measures true-start success on **validation scenes** (seeds from 2,000,000 on), never on
+items (the method's own entry: ``dgql`` and ``sac`` their Replay-id entry, ``guide`` its clone's
+``bc.yml`` entry), and measures true-start success on **validation scenes** (seeds from 2,000,000 on), never on
 the held-out scenes the suite reports (from 1,000,000). So every method can get the same tuning
 budget, chosen without looking at the reported scenes.
 
