@@ -25,7 +25,7 @@ def tuned(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("tuning")
     common = ["--quick", "--out", str(out), "--method", "bc", "--scenes", "3"]
     grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002", "--seeds", "2"])
-    grasping_tuning.main([*common, "--variant", "default"])
+    grasping_tuning.main([*common, "--variant", "default", "--save-models"])
     return out
 
 
@@ -40,6 +40,8 @@ def test_a_variant_runs_with_its_yaml_on_validation_scenes(tuned: Path) -> None:
         result = grasping.load_job_result(folder / "jobs" / f"bc__demos100__seed{seed}.json", QUICK)
         assert result["true_start_scenes"] == [grasping_tuning.VALIDATION_SEED_START, 3]
         assert result["hyperparams"][f"bc.yml {QUICK.plain_id}"]["learning_rate"] == 0.002
+    assert (tuned / "bc" / "default" / "models" / "bc__demos100__seed0.zip").is_file()  # --save-models
+    assert not (folder / "models").exists()
     default = json.loads((tuned / "bc" / "default" / "jobs" / "bc__demos100__seed0.json").read_text())
     assert default["hyperparams"] == grasping.job_hyperparams(grasping.Job("bc", "demos100", 0), QUICK)
 

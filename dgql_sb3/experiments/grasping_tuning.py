@@ -57,6 +57,7 @@ class Args:
     workers: int = 1
     out: Path = Path("docs/grasping/tuning")
     report_only: bool = False
+    save_models: bool = False
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -81,6 +82,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--workers", type=int, default=defaults.workers, help="local worker processes")
     parser.add_argument("--out", type=Path, default=defaults.out, help="tuning folder (default docs/grasping/tuning)")
     parser.add_argument("--report-only", action="store_true", help="rebuild tuning.md without running jobs")
+    parser.add_argument("--save-models", action="store_true",
+                        help="also save each job's final model (<variant>/models/), e.g. for the stage probe")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
     args = Args(**{**parsed, "set": tuple(parsed["set"])})
     if args.quick and parsed["out"] == defaults.out:
@@ -205,7 +208,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             print(f"{job.name} failed: {error!r}", file=sys.stderr, flush=True)
 
     if todo:
-        grasping.run_local(todo, preset, folder, args.workers, False, on_done, folder=yaml_folder, scene_seeds=seeds)
+        grasping.run_local(todo, preset, folder, args.workers, False, on_done, args.save_models,
+                           folder=yaml_folder, scene_seeds=seeds)  # fmt: skip
     rows = write_report(args.out)
     print(f"wrote {args.out / 'tuning.md'} ({len(rows)} variants)")
     if failed:
