@@ -83,7 +83,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--out", type=Path, default=defaults.out, help="tuning folder (default docs/grasping/tuning)")
     parser.add_argument("--report-only", action="store_true", help="rebuild tuning.md without running jobs")
     parser.add_argument("--save-models", action="store_true",
-                        help="also save each job's final model (<variant>/models/), e.g. for the stage probe")  # fmt: skip
+                        help="also save each job's final model (<variant>/models/), for the stage probe")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
     args = Args(**{**parsed, "set": tuple(parsed["set"])})
     if args.quick and parsed["out"] == defaults.out:
