@@ -247,12 +247,16 @@ def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int) ->
 def held_out_seeds(preset: Preset, extra_sets: Iterable[Path] = ()) -> list[int]:
     """The true-start scenes; raises if any of them is a scene of a shipped demo (or of ``extra_sets``)."""
     seeds = [HELD_OUT_SEED_START + i for i in range(preset.true_start_episodes)]
-    shipped = [dgql_envs.shipped_demos(name) for name in sorted(set(DEMO_FILES.values())) if is_shipped(name)]
-    demo_seeds = {d.reset_seed for path in [*shipped, *extra_sets] for d in dgql_envs.load_demos(path).demos}
-    shared = demo_seeds.intersection(seeds)
+    shared = demo_seeds(extra_sets).intersection(seeds)
     if shared:
         raise ValueError(f"held-out scene seeds {sorted(shared)[:5]} are demo scenes; move HELD_OUT_SEED_START")
     return seeds
+
+
+def demo_seeds(extra_sets: Iterable[Path] = ()) -> set[int]:
+    """The scene seeds of every shipped demo set of the suite (and of ``extra_sets``)."""
+    shipped = [dgql_envs.shipped_demos(name) for name in sorted(set(DEMO_FILES.values())) if is_shipped(name)]
+    return {d.reset_seed for path in [*shipped, *extra_sets] for d in dgql_envs.load_demos(path).demos}
 
 
 def is_shipped(name: str) -> bool:

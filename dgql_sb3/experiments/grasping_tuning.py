@@ -33,7 +33,6 @@ from typing import Any
 import numpy as np
 import yaml
 
-import dgql_envs
 from dgql_sb3.experiments import grasping
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, apply_overrides
@@ -102,11 +101,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def validation_seeds(preset: grasping.Preset, start: int, count: int) -> list[int]:
     """``count`` scene seeds from ``start``; raises if one is a held-out scene or a shipped demo's scene."""
     seeds = list(range(start, start + count))
-    held_out = set(grasping.held_out_seeds(preset))
-    names = sorted(set(grasping.DEMO_FILES.values()))
-    demo_seeds = {d.reset_seed for name in names if grasping.is_shipped(name)
-                  for d in dgql_envs.load_demos(dgql_envs.shipped_demos(name)).demos}  # fmt: skip
-    shared = sorted((held_out | demo_seeds).intersection(seeds))
+    shared = sorted((set(grasping.held_out_seeds(preset)) | grasping.demo_seeds()).intersection(seeds))
     if shared:
         raise ValueError(f"validation scenes {shared[:5]} are held-out or demo scenes; choose another --scene-start")
     return seeds
