@@ -26,12 +26,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import dgql_envs
 from dgql_sb3 import BC
 from dgql_sb3.buffers import DemoTransitions, demo_transitions
-from dgql_sb3.experiments.hyperparams import model_kwargs, normalize_kwargs, read_hyperparams
+from dgql_sb3.experiments.grasping import make_bc
+from dgql_sb3.experiments.hyperparams import read_hyperparams
 from dgql_sb3.experiments.imitation_probe import GRIP_COMMAND_FEATURE, STATE_ID, closed_loop_episode, open_loop_fit
 from dgql_sb3.experiments.stage_probe import NormalizedObservations
 
@@ -55,15 +55,8 @@ def hide_command(transitions: DemoTransitions) -> DemoTransitions:
 
 
 def clone(entry: dict[str, Any], transitions: DemoTransitions, make_env: Any, seed: int, updates: int) -> BC:
-    """The entry's BC, trained ``updates`` steps on ``transitions`` (observation statistics from them)."""
-    env: Any = DummyVecEnv([make_env])
-    normalize = normalize_kwargs(entry)
-    if normalize is not None:
-        env = VecNormalize(env, **normalize)
-    kwargs = model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id"))
-    model = BC(entry["policy"], env, demos=transitions, seed=seed, device="cpu", **kwargs)
-    model.pretrain(updates)
-    return model
+    """The entry's BC, as the suite builds it, trained ``updates`` steps on ``transitions`` (statistics from them)."""
+    return make_bc(entry, make_env(), transitions, seed).pretrain(updates)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -177,7 +177,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
     parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
     parser.add_argument(
-        "--methods", nargs="+", choices=METHODS, default=list(defaults.methods), help="run only these methods"
+        "--methods",
+        nargs="+",
+        choices=METHODS,
+        default=list(defaults.methods),
+        help="run only these methods (the jobs run in the suite's order, not the order given here: "
+        "condition by condition, every method of a condition for seed 0, then for seed 1, ...)",
     )
     parser.add_argument(
         "--conditions",
@@ -421,6 +426,21 @@ class JobRecorder(BaseCallback):
         return env_steps < self.budget
 
 
+def make_bc(entry: dict[str, Any], env: gym.Env, demos: Any, seed: int, device: str = "cpu", **kwargs: Any) -> BC:
+    """The BC of a ``bc.yml`` entry on ``env``, not yet trained (``pretrain`` it).
+
+    Where the entry normalizes, ``env`` goes behind a ``VecNormalize`` whose statistics come from the
+    demos' observations (``DemoLearnerMixin``) and then stay frozen. ``demos`` is a demo file or
+    ``DemoTransitions``; ``kwargs`` go to ``BC`` (``demo_env_id``, ``demo_env_kwargs``).
+    """
+    bc_env: Any = env
+    normalize = normalize_kwargs(entry)
+    if normalize is not None:
+        bc_env = VecNormalize(DummyVecEnv([lambda: env]), **normalize)
+    return BC(entry["policy"], bc_env, demos=demos, seed=seed, device=device,
+              **model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id")), **kwargs)  # fmt: skip
+
+
 def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
             folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
@@ -443,14 +463,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     algo_cls: type[OffPolicyAlgorithm]
     if job.method in ("bc", "guide"):
         entry = hyperparams(preset, "bc", preset.plain_id, folder)
-        plain_env = gym.make(preset.plain_id, **observation)
-        bc_env: Any = plain_env
-        bc_normalize = normalize_kwargs(entry)
-        if bc_normalize is not None:  # statistics of the demos' observations (DemoLearnerMixin), then frozen
-            bc_env = VecNormalize(DummyVecEnv([lambda: plain_env]), **bc_normalize)
-        bc = BC(entry["policy"], bc_env, demos=demos, seed=job.seed,
-                device=preset.device, demo_env_id=preset.plain_id, demo_env_kwargs=observation,
-                **model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id")))  # fmt: skip
+        bc = make_bc(entry, gym.make(preset.plain_id, **observation), demos, job.seed, preset.device,
+                     demo_env_id=preset.plain_id, demo_env_kwargs=observation)  # fmt: skip
+        bc_statistics = bc.get_vec_normalize_env()
         offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
         bc.pretrain(offline_steps)
     if job.method == "bc":
@@ -460,22 +475,22 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         stage_curve: list[list[float]] = []
         if save_models:
             bc.save(out / "models" / f"{job.name}.zip")
-            if isinstance(bc_env, VecNormalize):
-                bc_env.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
+            if bc_statistics is not None:
+                bc_statistics.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
     else:
         if job.method == "guide":
             guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
             bc.save(guide_path)
             guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
-            if isinstance(bc_env, VecNormalize):  # the guide sees what the clone learnt from
-                bc_env.save(str(guide_statistics))
+            if bc_statistics is not None:  # the guide sees what the clone learnt from
+                bc_statistics.save(str(guide_statistics))
             dgql_entry = hyperparams(preset, "qtopt", preset.replay_id, folder)
             entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": dgql_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
             horizon = math.ceil(float(np.mean(lengths)))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
                                           "guide_horizon": horizon, **observation}  # fmt: skip
-            if isinstance(bc_env, VecNormalize):
+            if bc_statistics is not None:
                 env_kwargs["guide_normalization"] = str(guide_statistics)
             if "num_stages" in dgql_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
