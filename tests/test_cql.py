@@ -58,6 +58,32 @@ def test_continuous_penalty_lowers_absent_actions() -> None:
     assert conservative < plain - 1.0, f"gap Q(far) - Q(data): plain {plain:.2f}, CQL {conservative:.2f}"
 
 
+def test_greedy_action_joins_the_penalty(tmp_path: Path) -> None:
+    demos = controller_demos(gain=0.3)
+    model = CQLQTOpt(
+        "MlpPolicy", gym.make(ENV_ID), demos=demos, cql_samples=1, cql_greedy=True, seed=0, batch_size=16,
+        policy_kwargs=dict(net_arch=[16]),
+    )  # fmt: skip
+    model.pretrain(20)
+    transitions = demo_transitions(demos)
+    observations, actions = th.as_tensor(transitions.observations[:16]), th.as_tensor(transitions.actions[:16])
+    features = model.q_net.features(observations)
+    current_q = model.q_net.q_from_parts(model.q_net.state_parts(features), actions)
+    th.manual_seed(5)
+    _, logs = model.extra_loss(None, features, current_q)  # type: ignore[arg-type]
+    th.manual_seed(5)
+    uniform = th.rand((16, 1, 1)) * 2 - 1
+    with th.no_grad():
+        greedy, _, parts = model.policy.greedy_actions(model.q_net, features)
+        both = model.q_net.q_from_parts(parts, th.cat([uniform, greedy[:, None, :]], dim=1))
+        expected = (th.logsumexp(both, dim=2) - np.log(2) - current_q).mean(dim=1).sum().item()
+    assert logs["cql_penalty"] == pytest.approx(expected, rel=1e-5)
+    model.save(tmp_path / "cql")
+    assert CQLQTOpt.load(tmp_path / "cql").cql_greedy is True
+    with pytest.raises(TypeError, match="cql_greedy"):
+        CQLQTOpt("MlpPolicy", gym.make(ENV_ID), cql_greedy="yes")  # type: ignore[arg-type]
+
+
 def test_online_with_a_separate_demo_buffer_and_save_load(tmp_path: Path) -> None:
     model = CQLQTOpt(
         "MlpPolicy", gym.make(ENV_ID), demos=controller_demos(gain=4.0), seed=0, learning_starts=50,

@@ -145,7 +145,10 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     (CQL paper, appendix F, without the policy samples: QT-Opt has no actor), per head:
     ``alpha * E_s[logsumexp_i Q(s, a_i) - log N - Q(s, a_data)]``. The constant log-volume of the
     action box is left out (it does not change the gradient). The sampled actions reuse the
-    state features computed for the TD loss. All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
+    state features computed for the TD loss. With ``cql_greedy``, the CEM-greedy action at each
+    state joins the uniform ones (QT-Opt's stand-in for CQL's policy samples): the TD target
+    maximizes with CEM, so the actions it picks are the ones the penalty must reach, and uniform
+    samples in a 4-D box seldom land near them. All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
 
     Args:
         policy: QT-Opt policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
@@ -153,6 +156,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         demos: demo set (or path) added to the replay buffer; ``None``: none.
         cql_alpha: weight of the conservative penalty (0 is plain QT-Opt).
         cql_samples: uniform actions per state for the logsumexp.
+        cql_greedy: also the CEM-greedy action of the online critic at each state (one more sample,
+            one CEM search per gradient step).
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
         demo_ratio: fraction of each batch drawn from the demos (a
@@ -167,6 +172,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         demos: DemoSource | None = None,
         cql_alpha: float = 1.0,
         cql_samples: int = 10,
+        cql_greedy: bool = False,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
         demo_ratio: float | None = None,
@@ -204,6 +210,9 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         self.demos = demos
         self.cql_alpha = float(cql_alpha)
         self.cql_samples = int(cql_samples)
+        if not isinstance(cql_greedy, bool):
+            raise TypeError(f"cql_greedy must be True or False, got {cql_greedy!r}")
+        self.cql_greedy = cql_greedy
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         self.demo_ratio = demo_ratio
@@ -249,7 +258,11 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     ) -> tuple[th.Tensor, dict[str, float]]:
         batch = features.shape[0]
         sampled = th.rand((batch, self.cql_samples, self.q_net.action_dim), device=features.device) * 2 - 1
+        if self.cql_greedy:
+            with th.no_grad():
+                greedy, _, _ = self.policy.greedy_actions(self.q_net, features.detach())
+            sampled = th.cat([sampled, greedy[:, None, :].to(sampled.dtype)], dim=1)
         sampled_q = self.q_net.q_from_parts(self.q_net.state_parts(features), sampled)  # (n_critics, B, N)
-        soft_max = th.logsumexp(sampled_q, dim=2) - math.log(self.cql_samples)
+        soft_max = th.logsumexp(sampled_q, dim=2) - math.log(sampled.shape[1])
         penalty = (soft_max - current_q).mean(dim=1).sum()
         return self.cql_alpha * penalty, {"cql_penalty": penalty.item()}
