@@ -246,7 +246,9 @@ def test_replay_fidelity_on_sampled_demos(name, state_env):
     for index in np.random.default_rng(7).choice(len(demo_set), size=3, replace=False):
         demo = demo_set[int(index)]
         state_env.reset(seed=demo.reset_seed)
-        np.testing.assert_array_equal(state_env.capture_state(), demo.initial_state)
+        # The scene from the seed, to the last bits on the recording machine; another CPU's MuJoCo
+        # build may round one element differently (1 ulp, 7e-18 on an AMD EPYC for a 2,000-set demo).
+        np.testing.assert_allclose(state_env.capture_state(), demo.initial_state, rtol=0, atol=1e-12)
         recorded = []
         for action in demo.actions:
             *_, reward = state_env.step(action)[:2]
