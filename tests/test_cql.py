@@ -13,6 +13,7 @@ import dgql_envs  # noqa: F401
 from dgql_sb3.buffers import DemoMixReplayBuffer, demo_transitions
 from dgql_sb3.callbacks import q_values
 from dgql_sb3.cql import CQLDQN, CQLQTOpt
+from dgql_sb3.qtopt import QTOpt
 from tests.point_reach import ENV_ID, assert_same_predictions, bingrasp_ids, controller_demos
 
 ROOMS = "demos/roomsgrid.npz"
@@ -82,6 +83,33 @@ def test_greedy_action_joins_the_penalty(tmp_path: Path) -> None:
     assert CQLQTOpt.load(tmp_path / "cql").cql_greedy is True
     with pytest.raises(TypeError, match="cql_greedy"):
         CQLQTOpt("MlpPolicy", gym.make(ENV_ID), cql_greedy="yes")  # type: ignore[arg-type]
+
+
+def test_q_bounds_clip_the_target_and_floor_the_penalty(tmp_path: Path) -> None:
+    demos = controller_demos(gain=0.3)
+    kwargs = dict(demos=demos, cql_samples=3, seed=0, batch_size=16, policy_kwargs=dict(net_arch=[16]))
+    model = CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_bounds=[0.0, 1.0], **kwargs)  # type: ignore[arg-type]
+    model.pretrain(20)
+    data = model.replay_buffer.sample(16)
+    high, low = data._replace(rewards=data.rewards + 5.0), data._replace(rewards=data.rewards - 5.0)
+    assert (QTOpt.td_target(model, high) > 1.0).all() and (QTOpt.td_target(model, low) < 0.0).all()
+    assert th.equal(model.td_target(high), th.ones(16)) and th.equal(model.td_target(low), th.zeros(16))
+    inside = QTOpt.td_target(model, data).clamp(0.0, 1.0)
+    assert th.equal(model.td_target(data), inside)
+    # A floor above every value: each sampled value counts as the floor, so the penalty is floor - Q(data).
+    floored = CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_bounds=(50.0, 60.0), **kwargs)  # type: ignore[arg-type]
+    features = floored.q_net.features(data.observations)
+    current_q = floored.q_net.q_from_parts(floored.q_net.state_parts(features), data.actions)
+    _, logs = floored.extra_loss(data, features, current_q)
+    assert logs["cql_penalty"] == pytest.approx((50.0 - current_q).mean(dim=1).sum().item(), rel=1e-5)
+    model.save(tmp_path / "cql")
+    loaded = CQLQTOpt.load(tmp_path / "cql")
+    assert tuple(loaded.q_bounds) == (0.0, 1.0) and th.equal(loaded.td_target(high), th.ones(16))
+    assert CQLQTOpt("MlpPolicy", gym.make(ENV_ID)).q_bounds is None
+    for bad, match in (([1.0, 0.0], "low < high"), ([0.0], r"\[low, high\]"), ("01", r"\[low, high\]"),
+                       ([0.0, float("nan")], "q_bounds\\[1\\]")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_bounds=bad)  # type: ignore[arg-type]
 
 
 def test_online_with_a_separate_demo_buffer_and_save_load(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -26,6 +27,18 @@ from dgql_sb3.qtopt import QTOpt, QTOptPolicy
 
 def _check_alpha(cql_alpha: float) -> None:
     finite_number("cql_alpha (0 is plain Q-learning)", cql_alpha, low=0.0)
+
+
+def _check_q_bounds(q_bounds: Sequence[float] | None) -> tuple[float, float] | None:
+    if q_bounds is None:
+        return None
+    if isinstance(q_bounds, (str, bytes)) or not isinstance(q_bounds, Sequence) or len(q_bounds) != 2:
+        raise ValueError(f"q_bounds must be None or [low, high] (the range of returns), got {q_bounds!r}")
+    low = finite_number("q_bounds[0] (the lowest return)", q_bounds[0])
+    high = finite_number("q_bounds[1] (the highest return)", q_bounds[1])
+    if not low < high:
+        raise ValueError(f"q_bounds must have low < high, got {q_bounds!r}")
+    return (low, high)
 
 
 class CQLDQN(DemoLearnerMixin, DQN):
@@ -148,7 +161,12 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     state features computed for the TD loss. With ``cql_greedy``, the CEM-greedy action at each
     state joins the uniform ones (QT-Opt's stand-in for CQL's policy samples): the TD target
     maximizes with CEM, so the actions it picks are the ones the penalty must reach, and uniform
-    samples in a 4-D box seldom land near them. All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
+    samples in the action box seldom land near them. With ``q_bounds = [low, high]`` (the range the returns
+    can take: ``[0, 1]`` for a 0/1 success reward), the TD target is clipped to it, and the penalty
+    pushes a sampled action's value down no further than ``low`` (Cal-QL's calibration, arXiv:2303.05479,
+    with the trivial reference value ``low``): without it, the uniform penalty drives most of the action
+    box far below any return and the data actions above them, and the bootstrapped targets can grow
+    without bound (docs/grasping/probes/q_landscape.txt). All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
 
     Args:
         policy: QT-Opt policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
@@ -158,6 +176,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         cql_samples: uniform actions per state for the logsumexp.
         cql_greedy: also the CEM-greedy action of the online critic at each state (one more sample,
             one CEM search per gradient step).
+        q_bounds: ``[low, high]`` the returns lie in, or ``None`` (default: unbounded, plain CQL):
+            TD targets are clipped to it, sampled values below ``low`` leave the penalty.
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
         demo_ratio: fraction of each batch drawn from the demos (a
@@ -173,6 +193,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         cql_alpha: float = 1.0,
         cql_samples: int = 10,
         cql_greedy: bool = False,
+        q_bounds: Sequence[float] | None = None,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
         demo_ratio: float | None = None,
@@ -213,6 +234,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         if not isinstance(cql_greedy, bool):
             raise TypeError(f"cql_greedy must be True or False, got {cql_greedy!r}")
         self.cql_greedy = cql_greedy
+        self.q_bounds = _check_q_bounds(q_bounds)
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         self.demo_ratio = demo_ratio
@@ -253,6 +275,12 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         super()._setup_model()
         self._demos_added = False
 
+    def td_target(self, data: ReplayBufferSamples) -> th.Tensor:
+        target = super().td_target(data)
+        if self.q_bounds is None:
+            return target
+        return target.clamp(self.q_bounds[0], self.q_bounds[1])
+
     def extra_loss(
         self, data: ReplayBufferSamples, features: th.Tensor, current_q: th.Tensor
     ) -> tuple[th.Tensor, dict[str, float]]:
@@ -263,6 +291,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
                 greedy, _, _ = self.policy.greedy_actions(self.q_net, features.detach())
             sampled = th.cat([sampled, greedy[:, None, :].to(sampled.dtype)], dim=1)
         sampled_q = self.q_net.q_from_parts(self.q_net.state_parts(features), sampled)  # (n_critics, B, N)
+        if self.q_bounds is not None:
+            sampled_q = sampled_q.clamp(min=self.q_bounds[0])  # values at the floor get no push down
         soft_max = th.logsumexp(sampled_q, dim=2) - math.log(sampled.shape[1])
         penalty = (soft_max - current_q).mean(dim=1).sum()
         return self.cql_alpha * penalty, {"cql_penalty": penalty.item()}
