@@ -166,7 +166,12 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     pushes a sampled action's value down no further than ``low`` (Cal-QL's calibration, arXiv:2303.05479,
     with the trivial reference value ``low``): without it, the uniform penalty drives most of the action
     box far below any return and the data actions above them, and the bootstrapped targets can grow
-    without bound (docs/grasping/probes/q_landscape.txt). All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
+    without bound (docs/grasping/probes/q_landscape.txt). Mind the floor's side effect: floored samples
+    no longer balance the push-up of the data action, which then sits ``alpha / 2`` above its target at every
+    step and, bootstrapped, near ``high + alpha / 2`` along the demos (measured on BinGrasp at
+    ``cql_alpha=1``: the greedy value 1.5 for ``[0, 1]``, docs/results.md 2d); keep ``cql_alpha`` well
+    below the reward's scale with it.
+    All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
 
     Args:
         policy: QT-Opt policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
