@@ -102,9 +102,21 @@ def test_q_bounds_clip_the_target_and_floor_the_penalty(tmp_path: Path) -> None:
     current_q = floored.q_net.q_from_parts(floored.q_net.state_parts(features), data.actions)
     _, logs = floored.extra_loss(data, features, current_q)
     assert logs["cql_penalty"] == pytest.approx((50.0 - current_q).mean(dim=1).sum().item(), rel=1e-5)
+    # q_floor=False: the same bounds clip the targets, but the penalty is plain CQL's (below the floor).
+    unfloored = CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_bounds=(50.0, 60.0), q_floor=False, **kwargs)  # type: ignore[arg-type]
+    unfloored.q_net.load_state_dict(floored.q_net.state_dict())
+    th.manual_seed(0)
+    _, plain_logs = CQLQTOpt.extra_loss(unfloored, data, features, current_q)
+    assert plain_logs["cql_penalty"] < logs["cql_penalty"] - 1.0
+    assert th.equal(unfloored.td_target(data), QTOpt.td_target(unfloored, data).clamp(50.0, 60.0))
+    with pytest.raises(TypeError, match="q_floor"):
+        CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_floor="no")  # type: ignore[arg-type]
     model.save(tmp_path / "cql")
     loaded = CQLQTOpt.load(tmp_path / "cql")
     assert tuple(loaded.q_bounds) == (0.0, 1.0) and th.equal(loaded.td_target(high), th.ones(16))
+    assert loaded.q_floor is True
+    unfloored.save(tmp_path / "cql_unfloored")
+    assert CQLQTOpt.load(tmp_path / "cql_unfloored").q_floor is False
     assert CQLQTOpt("MlpPolicy", gym.make(ENV_ID)).q_bounds is None
     for bad, match in (([1.0, 0.0], "low < high"), ([0.0], r"\[low, high\]"), ("01", r"\[low, high\]"),
                        ([0.0, float("nan")], "q_bounds\\[1\\]")):  # fmt: skip

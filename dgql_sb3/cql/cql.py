@@ -183,6 +183,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
             one CEM search per gradient step).
         q_bounds: ``[low, high]`` the returns lie in, or ``None`` (default: unbounded, plain CQL):
             TD targets are clipped to it, sampled values below ``low`` leave the penalty.
+        q_floor: with ``q_bounds``, floor the penalty's sampled values at ``low`` (default); ``False``
+            clips the TD targets only, so plain CQL's penalty with bounded targets.
         demo_env_id: env to replay the demos in (``None``: the set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
         demo_ratio: fraction of each batch drawn from the demos (a
@@ -199,6 +201,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         cql_samples: int = 10,
         cql_greedy: bool = False,
         q_bounds: Sequence[float] | None = None,
+        q_floor: bool = True,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
         demo_ratio: float | None = None,
@@ -240,6 +243,9 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
             raise TypeError(f"cql_greedy must be True or False, got {cql_greedy!r}")
         self.cql_greedy = cql_greedy
         self.q_bounds = _check_q_bounds(q_bounds)
+        if not isinstance(q_floor, bool):
+            raise TypeError(f"q_floor must be True or False, got {q_floor!r}")
+        self.q_floor = q_floor
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         self.demo_ratio = demo_ratio
@@ -296,7 +302,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
                 greedy, _, _ = self.policy.greedy_actions(self.q_net, features.detach())
             sampled = th.cat([sampled, greedy[:, None, :].to(sampled.dtype)], dim=1)
         sampled_q = self.q_net.q_from_parts(self.q_net.state_parts(features), sampled)  # (n_critics, B, N)
-        if self.q_bounds is not None:
+        if self.q_bounds is not None and self.q_floor:
             sampled_q = sampled_q.clamp(min=self.q_bounds[0])  # values at the floor get no push down
         soft_max = th.logsumexp(sampled_q, dim=2) - math.log(sampled.shape[1])
         penalty = (soft_max - current_q).mean(dim=1).sum()
