@@ -687,7 +687,7 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
                 median, low, high = _band([r["curve"] for r in group], grid)
                 label = method if len(conditions) == 1 else f"{method}, {group[0]['demos']:,} demos"
                 axis.plot(grid, median, color=colors[method], linestyle=linestyle,
-                          label=f"{label} ({len(group)} seeds)")  # fmt: skip
+                          label=f"{label} ({len(group)} seed{'' if len(group) == 1 else 's'})")  # fmt: skip
                 axis.fill_between(grid, low, high, color=colors[method], alpha=0.15)
         axis.set(title=title)
     thousands = matplotlib.ticker.FuncFormatter(lambda steps, _position: f"{steps / 1000:g}k" if steps else "0")
