@@ -105,8 +105,7 @@ def test_q_bounds_clip_the_target_and_floor_the_penalty(tmp_path: Path) -> None:
     # q_floor=False: the same bounds clip the targets, but the penalty is plain CQL's (below the floor).
     unfloored = CQLQTOpt("MlpPolicy", gym.make(ENV_ID), q_bounds=(50.0, 60.0), q_floor=False, **kwargs)  # type: ignore[arg-type]
     unfloored.q_net.load_state_dict(floored.q_net.state_dict())
-    th.manual_seed(0)
-    _, plain_logs = CQLQTOpt.extra_loss(unfloored, data, features, current_q)
+    _, plain_logs = unfloored.extra_loss(data, features, current_q)
     assert plain_logs["cql_penalty"] < logs["cql_penalty"] - 1.0
     assert th.equal(unfloored.td_target(data), QTOpt.td_target(unfloored, data).clamp(50.0, 60.0))
     with pytest.raises(TypeError, match="q_floor"):
