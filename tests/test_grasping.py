@@ -161,6 +161,25 @@ def test_rerunning_skips_finished_jobs_and_refuses_another_presets_files(suite: 
         grasping.main(["--quick", "--budget", "500", "--methods", "dgql", "--seeds", "1", "--out", str(suite)])
 
 
+def test_seed_list_picks_seeds_so_two_processes_can_share_a_suite(tmp_path: Path, capsys) -> None:
+    assert grasping.suite_jobs(["bc", "dgql"], ["demos100"], [2]) == [
+        grasping.Job("dgql", "demos100", 2), grasping.Job("bc", "demos100", 2)]  # fmt: skip
+    assert grasping.suite_jobs(["bc"], ["demos100"], [2, 0]) == grasping.suite_jobs(["bc"], ["demos100"], 3)[::2]
+    command = ["--quick", "--seed-list", "1", "--methods", "bc", "--conditions", "demos100", "--no-progress",
+               "--out", str(tmp_path)]  # fmt: skip
+    grasping.main(command)  # only seed 1 runs, not 0..1
+    assert "1 jobs: 0 finished (skipped), 1 to run" in capsys.readouterr().out
+    assert [path.name for path in (tmp_path / "jobs").glob("*.json")] == ["bc__demos100__seed1.json"]
+    assert json.loads((tmp_path / "jobs" / "bc__demos100__seed1.json").read_text())["seed"] == 1
+    grasping.main(command)  # and a rerun skips it
+    assert "1 jobs: 1 finished (skipped), 0 to run" in capsys.readouterr().out
+    for bad in (["--seed-list", "1", "1"], ["--seed-list", "-1"], ["--seeds", "2", "--seed-list", "1"]):
+        with pytest.raises(SystemExit):
+            grasping.parse_args(bad)
+    errors = capsys.readouterr().err
+    assert "--seed-list must be distinct seeds >= 0, got [1, 1]" in errors and "not allowed with argument" in errors
+
+
 def test_a_finished_job_of_other_hyperparameters_is_not_skipped_silently(suite: Path, tmp_path: Path) -> None:
     name = "dgql__demos100__seed0.json"
     result = json.loads((suite / "jobs" / name).read_text())

@@ -153,6 +153,7 @@ class Args:
     preset: str = "cpu"
     quick: bool = False
     seeds: int = 3
+    seed_list: tuple[int, ...] | None = None  # None: seeds 0..seeds-1
     methods: tuple[str, ...] = METHODS
     conditions: tuple[str, ...] | None = None  # None: every condition of the preset
     budget: int | None = None
@@ -175,7 +176,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
-    parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
+    seeds.add_argument(
+        "--seed-list",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="only these seeds instead of 0..N-1, e.g. --seed-list 2 to run seed 2 in one process while "
+        "seed 1 runs in another (two processes with the same --seeds would both start the same missing job)",
+    )
     parser.add_argument(
         "--methods",
         nargs="+",
@@ -234,19 +245,26 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
     parsed = vars(parser.parse_args(argv))
     conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
-    args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions})
+    seed_list = None if parsed["seed_list"] is None else tuple(parsed["seed_list"])
+    args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions, "seed_list": seed_list})
     if args.quick and args.out is None:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
         parser.error("--seeds, --workers and --budget must be >= 1")
+    if args.seed_list is not None and (min(args.seed_list) < 0 or len(set(args.seed_list)) < len(args.seed_list)):
+        parser.error(f"--seed-list must be distinct seeds >= 0, got {list(args.seed_list)}")
     return args  # fmt: skip
 
 
-def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int) -> list[Job]:
-    """The jobs of a suite, in the order they run (every seed of a block before the next block)."""
+def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int | Iterable[int]) -> list[Job]:
+    """The jobs of a suite, in the order they run (every seed of a block before the next block).
+
+    ``seeds``: a count N (seeds 0..N-1) or the seeds themselves.
+    """
     methods, conditions = set(methods), set(conditions)
+    seed_list = sorted(range(seeds) if isinstance(seeds, int) else set(seeds))
     return [Job(method, condition, seed) for condition, block in SUITE if condition in conditions
-            for seed in range(seeds) for method in block if method in methods]  # fmt: skip
+            for seed in seed_list for method in block if method in methods]  # fmt: skip
 
 
 def held_out_seeds(preset: Preset, extra_sets: Iterable[Path] = ()) -> list[int]:
@@ -785,7 +803,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     unknown = [c for c in conditions if c not in preset.conditions]
     if unknown:
         raise SystemExit(f"preset {preset.name} has no condition {unknown}; its conditions: {preset.conditions}")
-    jobs = [] if args.report_only else suite_jobs(args.methods, conditions, args.seeds)
+    seeds = args.seeds if args.seed_list is None else args.seed_list
+    jobs = [] if args.report_only else suite_jobs(args.methods, conditions, seeds)
     cache = out / "jobs" / ".demos"
     recorded = [record_missing_demo_set(c, cache) for c in sorted({job.condition for job in jobs})
                 if not is_shipped(DEMO_FILES[c])]  # fmt: skip
