@@ -77,6 +77,22 @@ def test_rerunning_a_variant_skips_it_and_other_changes_need_another_name(tuned:
         grasping_tuning.main([*common, "--variant", "norm", "--set", "learning_rate=0.1"])
 
 
+def test_seed_list_runs_only_the_seeds_it_names(tuned: Path, capsys) -> None:
+    """--seed-list 2 beside a finished --seeds 2: one job to run, seed 2, and the report counts 3 seeds."""
+    common = ["--quick", "--out", str(tuned), "--method", "bc", "--scenes", "3"]
+    grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002", "--seed-list", "1"])
+    assert "bc norm: 1 of 1 jobs finished (skipped), 0 to run" in capsys.readouterr().out
+    rows = grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002",
+                                 "--seed-list", "2"])  # fmt: skip
+    assert "bc norm: 0 of 1 jobs finished (skipped), 1 to run" in capsys.readouterr().out
+    assert sorted(path.name for path in (tuned / "bc" / "norm" / "jobs").glob("*.json")) == [
+        f"bc__demos100__seed{seed}.json" for seed in (0, 1, 2)]  # fmt: skip
+    assert [row["seeds"] for row in rows if row["variant"] == "norm"] == [3]
+    for bad in (["--seed-list", "1", "1"], ["--seed-list", "-1"], ["--seeds", "2", "--seed-list", "2"]):
+        with pytest.raises(SystemExit):
+            grasping_tuning.parse_args([*common, "--variant", "norm", *bad])
+
+
 def test_validation_scenes_miss_the_held_out_and_the_demo_scenes() -> None:
     seeds = grasping_tuning.validation_seeds(QUICK, grasping_tuning.VALIDATION_SEED_START, 5)
     assert seeds == list(range(2_000_000, 2_000_005))

@@ -50,6 +50,7 @@ class Args:
     quick: bool = False
     condition: str = "demos100"
     seeds: int = 1
+    seed_list: tuple[int, ...] | None = None  # None: seeds 0..seeds-1
     scenes: int | None = None  # None: the preset's true-start scene count
     scene_start: int = VALIDATION_SEED_START
     budget: int | None = None
@@ -71,7 +72,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
     parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
                         help="the demo set (condition of the suite) to tune on")  # fmt: skip
-    parser.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of the variant")
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of the variant")
+    seeds.add_argument("--seed-list", type=int, nargs="+", default=None, metavar="SEED",
+                       help="only these seeds instead of 0..N-1, e.g. --seed-list 1 beside --seed-list 0 in "
+                       "another process (two processes with the same --seeds would start the same job)")  # fmt: skip
     parser.add_argument("--scenes", type=int, default=None,
                         help="validation scenes per true-start check (default: the preset's count)")  # fmt: skip
     parser.add_argument("--scene-start", type=int, default=defaults.scene_start,
@@ -84,11 +89,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--save-models", action="store_true",
                         help="also save each job's final model (<variant>/models/), for the stage probe")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
-    args = Args(**{**parsed, "set": tuple(parsed["set"])})
+    seed_list = None if parsed["seed_list"] is None else tuple(parsed["seed_list"])
+    args = Args(**{**parsed, "set": tuple(parsed["set"]), "seed_list": seed_list})
     if args.quick and parsed["out"] == defaults.out:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.scenes is not None and args.scenes < 1):
         parser.error("--seeds, --workers and --scenes must be >= 1")
+    if args.seed_list is not None and (min(args.seed_list) < 0 or len(set(args.seed_list)) < len(args.seed_list)):
+        parser.error(f"--seed-list must be distinct seeds >= 0, got {list(args.seed_list)}")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be >= 1")
     if args.variant == "default" and args.set:
@@ -189,7 +197,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         write_variant_hyperparams(folder / "hyperparams", args.method, preset, args.set)
         write_json_atomically(record, variant)
     yaml_folder = folder / "hyperparams"
-    jobs = [grasping.Job(args.method, args.condition, seed) for seed in range(args.seeds)]
+    seed_list = range(args.seeds) if args.seed_list is None else sorted(args.seed_list)
+    jobs = [grasping.Job(args.method, args.condition, seed) for seed in seed_list]
     done = [job for job in jobs if (folder / "jobs" / f"{job.name}.json").is_file()]
     for job in done:
         grasping.check_finished_job(folder / "jobs" / f"{job.name}.json", job, preset, yaml_folder)
