@@ -11,7 +11,7 @@ open-loop plans, each followed by terminate:
 * ``hold``: H steps holding still with the gripper closed, then lifting at a speed (dz) for 4 cm per unit;
 * ``descend``: D steps down with the gripper open, C steps closing (still), 5 steps up.
 
-The tables are in docs/bingrasp.md ("Training DGQL on it") and docs/results.md (2c).
+The tables are in docs/bingrasp.md ("Training DGQL on it") and docs/results.md (2.2).
 """
 
 from __future__ import annotations

@@ -533,7 +533,7 @@ def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_re
 
 
 def test_replay_ids_default_to_the_measured_curriculum_shape():
-    """K = 25 and replay noise 0.05 unless the caller says otherwise (docs/results.md, 2c)."""
+    """K = 25 and replay noise 0.05 unless the caller says otherwise (docs/results.md, 2.2)."""
     from dgql_envs.bingrasp import REPLAY_DEFAULTS
 
     for env_id in ("DGQL/BinGraspStateReplay-v0", "DGQL/BinGraspReplay-v0"):

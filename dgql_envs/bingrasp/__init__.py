@@ -29,7 +29,7 @@ BINGRASP_IDS: dict[str, tuple[str, str | None]] = {
 #: The curriculum shape the ``...Replay-v0`` ids default to (``gym.make`` kwargs override them):
 #: K = 25 stages (the shipped demos have 20-28 steps, about one demo step per stage; the gridworld
 #: rule |tau| + 1 would give 29). K = 15 descended as fast at first, but every DGQL run that reached
-#: stage 0 used K = 25 (docs/results.md 2c.5-7). Replay noise 0.05 (Gaussian, per action unit: 1.5 mm
+#: stage 0 used K = 25 (docs/results.md 2.2, items 5-7). Replay noise 0.05 (Gaussian, per action unit: 1.5 mm
 #: of grip motion per step), with which every stage of the second half of the descent has an
 #: open-loop plan that succeeds on >= 97% of starts (benchmarks/probe_bingrasp_stages.py, at K = 15).
 REPLAY_DEFAULTS: dict[str, Any] = {"num_stages": 25, "replay_noise": 0.05}

@@ -169,7 +169,7 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     without bound (docs/grasping/probes/q_landscape.txt). Mind the floor's side effect: floored samples
     no longer balance the push-up of the data action, which then sits ``alpha / 2`` above its target at every
     step and, bootstrapped, near ``high + alpha / 2`` along the demos (measured on BinGrasp at
-    ``cql_alpha=1``: the greedy value 1.5 for ``[0, 1]``, docs/results.md 2d); keep ``cql_alpha`` well
+    ``cql_alpha=1``: the greedy value 1.5 for ``[0, 1]``, docs/results.md 2.3); keep ``cql_alpha`` well
     below the reward's scale with it.
     All other arguments are :class:`~dgql_sb3.qtopt.QTOpt`'s.
 

@@ -12,7 +12,7 @@ grasp pose), then each variant's mean and std over seeds.
 
 A clone that only learnt to repeat the command in force never starts a grasp in closed loop;
 hidden, the command cannot be copied and the close must be read from the scene. A diagnosis of the
-baseline (docs/results.md, 2d), not a method of the suite: there every method sees the same
+baseline (docs/results.md, 2.3), not a method of the suite: there every method sees the same
 observation.
 """
 
