@@ -176,17 +176,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
-    seeds = parser.add_mutually_exclusive_group()
-    seeds.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of every job")
-    seeds.add_argument(
-        "--seed-list",
-        type=int,
-        nargs="+",
-        default=None,
-        metavar="SEED",
-        help="only these seeds instead of 0..N-1, e.g. --seed-list 2 to run seed 2 in one process while "
-        "seed 1 runs in another (two processes with the same --seeds would both start the same missing job)",
-    )
+    add_seed_arguments(parser, defaults.seeds, "every job")
     parser.add_argument(
         "--methods",
         nargs="+",
@@ -245,15 +235,36 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
     parsed = vars(parser.parse_args(argv))
     conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
-    seed_list = None if parsed["seed_list"] is None else tuple(parsed["seed_list"])
+    seed_list = checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions, "seed_list": seed_list})
     if args.quick and args.out is None:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
         parser.error("--seeds, --workers and --budget must be >= 1")
-    if args.seed_list is not None and (min(args.seed_list) < 0 or len(set(args.seed_list)) < len(args.seed_list)):
-        parser.error(f"--seed-list must be distinct seeds >= 0, got {list(args.seed_list)}")
     return args  # fmt: skip
+
+
+def add_seed_arguments(parser: argparse.ArgumentParser, default: int, of: str) -> None:
+    """``--seeds N`` (seeds 0..N-1 of ``of``) or ``--seed-list SEED ...``, not both; read back with
+    :func:`checked_seed_list`. Shared by this command and ``grasping_tuning``."""
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, default=default, help=f"seeds 0..N-1 of {of}")
+    seeds.add_argument(
+        "--seed-list",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="only these seeds instead of 0..N-1, e.g. --seed-list 2 to run seed 2 in one process while "
+        "seed 1 runs in another (two processes with the same --seeds would both start the same missing job)",
+    )
+
+
+def checked_seed_list(parser: argparse.ArgumentParser, seed_list: list[int] | None) -> tuple[int, ...] | None:
+    """The parsed ``--seed-list`` as a tuple (None without it); a parser error unless distinct seeds >= 0."""
+    if seed_list is not None and (min(seed_list) < 0 or len(set(seed_list)) < len(seed_list)):
+        parser.error(f"--seed-list must be distinct seeds >= 0, got {seed_list}")
+    return None if seed_list is None else tuple(seed_list)
 
 
 def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int | Iterable[int]) -> list[Job]:

@@ -72,11 +72,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
     parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
                         help="the demo set (condition of the suite) to tune on")  # fmt: skip
-    seeds = parser.add_mutually_exclusive_group()
-    seeds.add_argument("--seeds", type=int, default=defaults.seeds, help="seeds 0..N-1 of the variant")
-    seeds.add_argument("--seed-list", type=int, nargs="+", default=None, metavar="SEED",
-                       help="only these seeds instead of 0..N-1, e.g. --seed-list 1 beside --seed-list 0 in "
-                       "another process (two processes with the same --seeds would start the same job)")  # fmt: skip
+    grasping.add_seed_arguments(parser, defaults.seeds, "the variant")
     parser.add_argument("--scenes", type=int, default=None,
                         help="validation scenes per true-start check (default: the preset's count)")  # fmt: skip
     parser.add_argument("--scene-start", type=int, default=defaults.scene_start,
@@ -89,14 +85,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--save-models", action="store_true",
                         help="also save each job's final model (<variant>/models/), for the stage probe")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
-    seed_list = None if parsed["seed_list"] is None else tuple(parsed["seed_list"])
+    seed_list = grasping.checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "set": tuple(parsed["set"]), "seed_list": seed_list})
     if args.quick and parsed["out"] == defaults.out:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.scenes is not None and args.scenes < 1):
         parser.error("--seeds, --workers and --scenes must be >= 1")
-    if args.seed_list is not None and (min(args.seed_list) < 0 or len(set(args.seed_list)) < len(args.seed_list)):
-        parser.error(f"--seed-list must be distinct seeds >= 0, got {list(args.seed_list)}")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be >= 1")
     if args.variant == "default" and args.set:
