@@ -180,6 +180,36 @@ def test_seed_list_picks_seeds_so_two_processes_can_share_a_suite(tmp_path: Path
     assert "--seed-list must be distinct seeds >= 0, got [1, 1]" in errors and "not allowed with argument" in errors
 
 
+def test_a_dry_run_lists_the_jobs_to_run_with_their_cost_and_writes_nothing(
+    suite: Path, tmp_path: Path, capsys
+) -> None:
+    (tmp_path / "jobs").mkdir()
+    cpu_s = {}
+    for name in ("dgql__demos100__seed0", "cql__demos100__seed0"):
+        text = (suite / "jobs" / f"{name}.json").read_text()
+        (tmp_path / "jobs" / f"{name}.json").write_text(text)
+        cpu_s[name.split("__")[0]] = json.loads(text)["cpu_s"]
+    before = sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*"))
+    runs = grasping.main(["--quick", "--seeds", "2", "--methods", "dgql", "cql", "sac", "--conditions", "demos100",
+                          "demos200", "--dry-run", "--no-progress", "--out", str(tmp_path)])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert runs == [] and sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*")) == before
+    assert "8 jobs: 2 finished (skipped), 6 to run" in printed
+    listed = {line.split()[0]: line for line in printed.splitlines() if line.startswith("  ")}
+    to_run = ["dgql__demos100__seed1", "cql__demos100__seed1", "sac__demos100__seed0", "sac__demos100__seed1",
+              "cql__demos200__seed0", "cql__demos200__seed1"]  # fmt: skip
+    assert sorted(listed) == sorted(to_run)
+    assert f"~{cpu_s['dgql']:,.0f} CPU-s (mean of 1 finished)" in listed["dgql__demos100__seed1"]
+    assert f"~{cpu_s['cql']:,.0f} CPU-s (mean of 1 of its other conditions)" in listed["cql__demos200__seed0"]
+    assert "no finished job of sac" in listed["sac__demos100__seed0"]
+    total = cpu_s["dgql"] + 3 * cpu_s["cql"]
+    summary = f"estimated: ~{total:,.0f} CPU-s (~{total / 3600:.1f} CPU-hours) for 4 jobs, 2 without an estimate"
+    assert summary in printed
+    with pytest.raises(SystemExit):
+        grasping.parse_args(["--dry-run", "--report-only"])
+    assert "--dry-run lists jobs to run, --report-only runs none" in capsys.readouterr().err
+
+
 def test_a_finished_job_of_other_hyperparameters_is_not_skipped_silently(suite: Path, tmp_path: Path) -> None:
     name = "dgql__demos100__seed0.json"
     result = json.loads((suite / "jobs" / name).read_text())

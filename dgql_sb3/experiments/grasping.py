@@ -162,6 +162,7 @@ class Args:
     out: Path | None = None
     progress: bool = True
     report_only: bool = False
+    dry_run: bool = False
     save_models: bool = False
 
 
@@ -233,10 +234,18 @@ def parse_args(argv: list[str] | None = None) -> Args:
         action="store_true",
         help="rebuild grasping.json/.md/.png from the job files without running jobs",
     )
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the jobs still to run, each with the CPU-seconds that finished jobs of its method took; "
+        "run nothing, write nothing",
+    )
     parsed = vars(parser.parse_args(argv))
     conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
     seed_list = checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions, "seed_list": seed_list})
+    if args.dry_run and args.report_only:
+        parser.error("--dry-run lists jobs to run, --report-only runs none: give one")
     if args.quick and args.out is None:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
@@ -586,6 +595,34 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     return result
 
 
+def cost_estimate(todo: list[Job], out: Path) -> str:
+    """The jobs still to run, each with the mean CPU-seconds of the finished jobs (any seed) of its method.
+
+    Finished jobs of the same method and condition give the estimate where there are any, otherwise
+    those of the method's other conditions (marked so). A job running elsewhere is listed as to run.
+    """
+    finished: dict[tuple[str, str], list[float]] = {}
+    for path in sorted((out / "jobs").glob("*.json")):
+        result = load_job_result(path)
+        finished.setdefault((result["method"], result["condition"]), []).append(float(result["cpu_s"]))
+    lines, total, unknown = [], 0.0, 0
+    for job in todo:
+        same = finished.get((job.method, job.condition), [])
+        other = [s for (method, _), cpu in finished.items() if method == job.method for s in cpu]
+        if same or other:
+            cpu_s = float(np.mean(same or other))
+            source = f"mean of {len(same)} finished" if same else f"mean of {len(other)} of its other conditions"
+            total += cpu_s
+            lines.append(f"  {job.name:32s} {f'~{cpu_s:,.0f}':>9s} CPU-s ({source})")
+        else:
+            unknown += 1
+            lines.append(f"  {job.name:32s} no finished job of {job.method} to estimate from")
+    summary = f"estimated: ~{total:,.0f} CPU-s (~{total / 3600:.1f} CPU-hours) for {len(todo) - unknown} jobs"
+    if unknown:
+        summary += f", {unknown} without an estimate"
+    return "\n".join(["dry run: nothing runs or is written.", *lines, summary])
+
+
 def load_job_result(path: Path, preset: Preset | None = None) -> dict[str, Any]:
     """A job file, validated: the schema's keys with the right types, and (if given) the same preset."""
     result = json.loads(path.read_text())
@@ -826,6 +863,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
     todo = [job for job in jobs if job not in done]
     print(f"{len(jobs)} jobs: {len(done)} finished (skipped), {len(todo)} to run; results in {out}")
+    if args.dry_run:
+        print(cost_estimate(todo, out))
+        return []
     failed: list[tuple[Job, BaseException]] = []
     overall = tqdm(total=len(todo), desc="jobs", position=0, disable=not args.progress, unit="job")
 
