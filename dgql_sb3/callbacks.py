@@ -25,8 +25,12 @@ from dgql_envs.replay import finite_number, validate_stage
 STAGE_ATTRIBUTE = "dgql_curriculum_stage"
 #: Attribute under which the training-episode window (outcomes at the current stage) is stored on the model.
 WINDOW_ATTRIBUTE = "dgql_curriculum_window"
+#: Attribute under which the best success of any check so far (the relative gate's reference) is stored on the model.
+BEST_ATTRIBUTE = "dgql_curriculum_best"
 #: The ways :class:`CurriculumCallback` can measure success at a stage.
 STAGE_CHECKS = ("evaluation", "training")
+#: The rules by which :class:`CurriculumCallback` decides that a stage is passed.
+GATES = ("absolute", "relative")
 
 
 def evaluate_success(
@@ -98,9 +102,17 @@ class CurriculumCallback(BaseCallback):
       window's outcomes are stored on the model too (``model.dgql_curriculum_window``), so a saved
       and reloaded model resumes with its stage and its partly filled window.
 
-    In either mode, if the success rate is at least ``threshold`` (beta) and ``L > 0``, every
-    training (and eval) env moves to ``L - 1`` (one stage per check). The stage is stored on the
-    model (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage.
+    In either mode, if the success rate passes the gate and ``L > 0``, every training (and eval) env
+    moves to ``L - 1`` (one stage per check). The stage is stored on the model
+    (``model.dgql_curriculum_stage``), so a saved and reloaded model resumes at its stage. Two gates:
+
+    - ``gate="absolute"`` (default; the DGQL paper's beta): success >= ``threshold``.
+    - ``gate="relative"`` (JSRL's, arXiv:2204.02372: move on while the combined policy does about as
+      well as it has done so far): success > 0 and success >= ``threshold`` x the best success of any
+      earlier check (any stage; the first check with success > 0 passes). For a guide whose own success
+      is below any useful beta (a BC guide at 0.1 never passes an absolute 0.8), the curriculum still
+      moves as long as the exploration policy keeps up. The best is stored on the model
+      (``model.dgql_curriculum_best``), so a reloaded model keeps its reference.
 
     Logged at every check: ``curriculum/stage``, ``curriculum/success``, ``curriculum/replay_steps``
     (replayed env steps so far, all training envs), ``curriculum/eval_steps`` (env steps spent on
@@ -110,7 +122,8 @@ class CurriculumCallback(BaseCallback):
     training episode once the window is full).
 
     Args:
-        threshold: beta, the success rate needed to move one stage back, in (0, 1].
+        threshold: beta, in (0, 1]: with ``gate="absolute"`` the success rate needed to move one stage
+            back, with ``gate="relative"`` the share of the best success so far.
         eval_freq: evaluate every this many callback calls (one call = one step of every env).
         eval_every_episodes: if set, evaluate after every this many finished training episodes
             instead, while the stage is above 0; at stage 0 there is nothing left to advance and
@@ -127,6 +140,7 @@ class CurriculumCallback(BaseCallback):
             ``eval_env`` and ``deterministic`` apply to the first only, ``window`` to the second.
         window: in the training mode, the number of training episodes at the current stage whose
             success rate decides (no decision before ``window`` of them have ended).
+        gate: ``"absolute"`` or ``"relative"`` (see above).
         verbose: 1 prints every stage change.
     """
 
@@ -141,9 +155,14 @@ class CurriculumCallback(BaseCallback):
         stage_check: str = "evaluation",
         window: int = 10,
         final_stage_eval_freq: int | None = None,
+        gate: str = "absolute",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        if gate not in GATES:
+            raise ValueError(f"gate must be one of {GATES}, got {gate!r}")
+        self.gate = gate
+        self.best_success: float | None = None
         if final_stage_eval_freq is not None and final_stage_eval_freq < 1:
             raise ValueError(f"final_stage_eval_freq must be >= 1 or None, got {final_stage_eval_freq}")
         self.final_stage_eval_freq = final_stage_eval_freq
@@ -207,6 +226,8 @@ class CurriculumCallback(BaseCallback):
         self.num_stages = num_stages.pop()
         saved = getattr(self.model, STAGE_ATTRIBUTE, None)
         self._apply_stage(int(saved) if saved is not None else int(min(stages)))
+        best = getattr(self.model, BEST_ATTRIBUTE, None)
+        self.best_success = None if best is None else float(best)
         if self.stage_check == "training":
             self._outcomes.clear()
             self._outcomes.extend(getattr(self.model, WINDOW_ATTRIBUTE, None) or [])
@@ -288,10 +309,19 @@ class CurriculumCallback(BaseCallback):
             if len(self._outcomes) == self.window:
                 self._decide(float(np.mean(self._outcomes)))
 
+    def passes(self, success: float) -> bool:
+        """Whether ``success`` at the current stage passes the gate (before this check updates the best)."""
+        if self.gate == "absolute":
+            return success >= self.threshold
+        return success > 0 and success >= self.threshold * (self.best_success or 0.0)
+
     def _decide(self, success: float) -> None:
-        """Move one stage back if ``success`` at the current stage reaches beta; record and log the check."""
+        """Move one stage back if ``success`` at the current stage passes the gate; record and log the check."""
         evaluated_stage = self.stage
-        if success >= self.threshold and self.stage > 0:
+        passed = self.passes(success)
+        self.best_success = success if self.best_success is None else max(self.best_success, success)
+        setattr(self.model, BEST_ATTRIBUTE, self.best_success)
+        if passed and self.stage > 0:
             self._apply_stage(self.stage - 1)
             self._outcomes.clear()
             self._store_window()
@@ -308,6 +338,8 @@ class CurriculumCallback(BaseCallback):
         self.logger.record("curriculum/replay_steps", replay)
         self.logger.record("curriculum/eval_steps", self.eval_steps)
         self.logger.record("curriculum/restored_starts", self.restored_starts())
+        if self.gate == "relative":
+            self.logger.record("curriculum/best_success", self.best_success)
 
 
 @dataclass(frozen=True)

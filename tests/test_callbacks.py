@@ -272,6 +272,47 @@ def test_training_episode_checks_resume_with_the_windows_stage(line_demos, tmp_p
     assert resumed.window_outcomes[: len(window)] == window  # the partly filled window goes on
 
 
+def _check_gate_decisions(callback, threshold):
+    """Every check of a relative-gate run moved the stage exactly when the gate rule says."""
+    best = None
+    for record in callback.history:
+        rule = record.success > 0 and record.success >= threshold * (best or 0.0)
+        moved = record.stage < record.evaluated_stage
+        assert moved == (rule and record.evaluated_stage > 0), (record, best)
+        best = record.success if best is None else max(best, record.success)
+    assert callback.best_success == best
+
+
+def test_relative_gate_moves_on_below_beta_as_jsrl_does(line_demos, tmp_path):
+    # A behaviour policy that stays random: its success at a stage stays below an absolute 0.9, so
+    # only a gate relative to the best success so far lets the curriculum move.
+    random_q = dict(exploration_initial_eps=1.0, exploration_final_eps=1.0)
+    runs = {}
+    for gate in ("absolute", "relative"):
+        env = _line6(line_demos, replay_noise=0.1)
+        model = QLearning("TabularPolicy", env, seed=0, **random_q)
+        callback = CurriculumCallback(threshold=0.9, stage_check="training", window=20, gate=gate)
+        model.learn(4000, callback=callback)
+        runs[gate] = (model, callback)
+    absolute, relative = runs["absolute"][1], runs["relative"][1]
+    assert max(r.success for r in absolute.history) < 0.9 and absolute.stage == 5, "absolute 0.9: no stage passed"
+    moves = [r for r in relative.history if r.stage < r.evaluated_stage]
+    assert len(moves) >= 2 and all(r.success < 0.9 for r in moves), [(r.evaluated_stage, r.success) for r in moves]
+    _check_gate_decisions(relative, 0.9)
+    model = runs["relative"][0]
+    assert model.dgql_curriculum_best == relative.best_success > 0
+    model.save(tmp_path / "q.zip")
+    loaded = QLearning.load(tmp_path / "q.zip", env=_line6(line_demos))
+    resumed = CurriculumCallback(threshold=0.9, stage_check="training", window=20, gate="relative")
+    loaded.learn(1, callback=resumed, reset_num_timesteps=False)
+    assert resumed.best_success == relative.best_success and resumed.stage == relative.stage
+
+
+def test_gate_must_be_known():
+    with pytest.raises(ValueError, match="gate must be one of"):
+        CurriculumCallback(gate="jsrl")
+
+
 def test_training_episode_checks_need_is_success_and_valid_arguments():
     from tests.test_envs import _frozen_lake_demos
 

@@ -121,3 +121,35 @@ def test_the_guide_of_a_normalized_clone_runs_with_the_clones_statistics(tmp_pat
     assert result["hyperparams"][f"bc.yml {QUICK.plain_id}"]["normalize"] == {"norm_obs": True, "norm_reward": False}
     assert result["replay_steps"] > 0  # the guide rolled out
     assert not list((folder / "jobs" / ".guides").iterdir())  # the guide and its statistics lived for the job only
+
+
+def test_a_guide_variant_can_give_its_curriculum_jsrls_relative_gate(tmp_path: Path) -> None:
+    """``curriculum.gate=relative``: the guide's curriculum (DGQL's Replay-id entry) runs with JSRL's gate."""
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "gate-relative",
+                          "--set", "curriculum.gate=relative", "--scenes", "2"])  # fmt: skip
+    folder = tmp_path / "guide" / "gate-relative"
+    written = yaml.safe_load((folder / "hyperparams" / "qtopt.yml").read_text())
+    ((name, kwargs),) = written[QUICK.replay_id]["callback"][0].items()
+    assert name == "dgql_sb3.callbacks.CurriculumCallback" and kwargs["gate"] == "relative"
+    shipped = yaml.safe_load((grasping.HYPERPARAMS_DIR / "qtopt.yml").read_text())
+    assert written[QUICK.plain_id] == shipped[QUICK.plain_id]  # only the curriculum's entry changed
+    assert yaml.safe_load((folder / "hyperparams" / "bc.yml").read_text()) == yaml.safe_load(
+        (grasping.HYPERPARAMS_DIR / "bc.yml").read_text())  # fmt: skip
+    result = grasping.load_job_result(folder / "jobs" / "guide__demos100__seed0.json", QUICK)
+    recorded = result["hyperparams"][f"qtopt.yml {QUICK.replay_id}"]["callback"][0]
+    assert recorded["dgql_sb3.callbacks.CurriculumCallback"]["gate"] == "relative"
+    # The stage moved back exactly where the relative gate says (beta x the best success so far, success > 0).
+    threshold = kwargs["threshold"]
+    checks = result["stage_curve"]
+    assert len(checks) >= 2 and result["replay_steps"] > 0
+    best = None
+    for (_, stage, success), (_, next_stage, _) in zip(checks, checks[1:]):
+        passes = success > 0 and success >= threshold * (best or 0.0)
+        assert next_stage == (stage - 1 if passes and stage > 0 else stage), (stage, success, best)
+        best = success if best is None else max(best, success)
+
+
+def test_curriculum_items_need_a_method_with_a_curriculum(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="bc has no curriculum"):
+        grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "bc", "--variant", "gate",
+                              "--set", "curriculum.gate=relative"])  # fmt: skip

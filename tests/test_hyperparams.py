@@ -44,6 +44,18 @@ def test_overrides_set_model_and_env_keys_without_touching_the_entry():
         apply_overrides(entry, ["noise_std"])
 
 
+def test_curriculum_overrides_set_the_curriculum_callbacks_keywords_only():
+    entry = read_hyperparams("qtopt", "DGQL/BinGraspStateReplay-v0")
+    changed = apply_overrides(entry, ["curriculum.gate=relative", "curriculum.threshold=0.7"])
+    ((name, kwargs),) = changed["callback"][0].items()
+    assert name == "dgql_sb3.callbacks.CurriculumCallback"
+    assert kwargs["gate"] == "relative" and kwargs["threshold"] == 0.7 and kwargs["eval_freq"] == 500
+    original = entry["callback"][0]["dgql_sb3.callbacks.CurriculumCallback"]
+    assert original["threshold"] == 0.8 and "gate" not in original  # the entry read stays as it was
+    with pytest.raises(ValueError, match="has no dgql_sb3.callbacks.CurriculumCallback"):
+        apply_overrides(read_hyperparams("qtopt", "DGQL/BinGraspState-v0"), ["curriculum.gate=relative"])
+
+
 def test_qtopt_explores_around_its_greedy_action_with_the_noise():
     """With epsilon 0, the stored actions are the CEM-greedy ones plus the Gaussian noise."""
     entry = {"noise_type": "normal", "noise_std": 0.3, "learning_starts": 0, "exploration_initial_eps": 0.0,

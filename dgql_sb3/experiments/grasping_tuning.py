@@ -17,7 +17,11 @@ Files under ``--out`` (default ``docs/grasping/tuning``):
 
 Like the suite, a rerun skips finished jobs; a variant name stands for one set of ``--set`` items
 (rerunning it with others is refused). ``--set`` takes ``KEY=VALUE`` and ``env_kwargs.KEY=VALUE``
-items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs="dict(net_arch=[64])"``).
+items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs="dict(net_arch=[64])"``),
+and, for the methods with a curriculum, ``curriculum.KEY=VALUE`` for its ``CurriculumCallback``
+(``dgql`` and ``sac``: in their own entry; ``guide``: in DGQL's Replay-id entry, which its curriculum
+reads): ``--method guide --variant gate-relative --set curriculum.gate=relative`` runs the guide with
+JSRL's relative gate.
 """
 
 from __future__ import annotations
@@ -39,6 +43,9 @@ from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, apply_overrides
 
 #: Validation scenes start here: past the held-out scenes (from 1,000,000) and every demo's scene.
 VALIDATION_SEED_START = 2_000_000
+#: The YAML entry whose ``CurriculumCallback`` a method's curriculum runs with (``curriculum.KEY=VALUE``
+#: items): the guide's curriculum is DGQL's (its Replay-id entry), its own entry is its clone's.
+CURRICULUM_ENTRIES = {"dgql": ("qtopt", "replay"), "sac": ("sac_dgql", "replay"), "guide": ("qtopt", "replay")}
 
 
 @dataclasses.dataclass
@@ -67,7 +74,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--variant", default=defaults.variant,
                         help="name of this variant (a folder name; 'default': no --set items)")  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs)")  # fmt: skip
+                        help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs, "
+                             "curriculum.KEY=VALUE for its curriculum callback)")  # fmt: skip
     parser.add_argument("--preset", choices=("cpu", "paper"), default=defaults.preset, help="the suite's preset")
     parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
     parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
@@ -119,14 +127,20 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(HYPERPARAMS_DIR, tmp, ignore=shutil.ignore_patterns("*.py", "__pycache__"))
     try:
-        algo, which = grasping.METHOD_ENTRIES[method][0]
-        env_id = preset.plain_id if which == "plain" else preset.replay_id
-        path = tmp / f"{algo}.yml"
-        entries = yaml.safe_load(path.read_text())
-        if env_id not in entries:
-            raise KeyError(f"{path.name} has no entry for {env_id!r}")
-        entries[env_id] = apply_overrides(entries[env_id], list(items))
-        path.write_text(yaml.safe_dump(entries, sort_keys=False))
+        curriculum = [item for item in items if item.startswith("curriculum.")]
+        if curriculum and method not in CURRICULUM_ENTRIES:
+            raise ValueError(f"{curriculum[0]!r}: {method} has no curriculum (only {sorted(CURRICULUM_ENTRIES)} do)")
+        targets = [(grasping.METHOD_ENTRIES[method][0], [item for item in items if item not in curriculum])]
+        if curriculum:
+            targets.append((CURRICULUM_ENTRIES[method], curriculum))
+        for (algo, which), changes in targets:
+            env_id = preset.plain_id if which == "plain" else preset.replay_id
+            path = tmp / f"{algo}.yml"
+            entries = yaml.safe_load(path.read_text())
+            if env_id not in entries:
+                raise KeyError(f"{path.name} has no entry for {env_id!r}")
+            entries[env_id] = apply_overrides(entries[env_id], changes)
+            path.write_text(yaml.safe_dump(entries, sort_keys=False))
         grasping.observation_kwargs(preset, tmp)  # a variant must not change what the methods see
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

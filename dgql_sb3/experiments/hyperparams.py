@@ -21,6 +21,8 @@ from dgql_sb3.zoo import HYPERPARAMS_DIR
 ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "env_wrapper", "normalize", "frame_stack")
 #: rl_zoo3's action-noise keys: turned into an SB3 ``action_noise`` (as rl_zoo3 does) by :func:`model_kwargs`.
 NOISE_KEYS = ("noise_type", "noise_std")
+#: The dotted name of the curriculum callback in a YAML entry's ``callback`` list (``curriculum.KEY=VALUE`` overrides).
+CURRICULUM_CALLBACK = "dgql_sb3.callbacks.CurriculumCallback"
 
 
 def parse_kwargs_string(text: str, key: str = "policy_kwargs") -> dict[str, Any]:
@@ -138,27 +140,41 @@ def normalize_kwargs(entry: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def apply_overrides(entry: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """A copy of ``entry`` with ``KEY=VALUE`` items set (``env_kwargs.KEY=VALUE`` for an env kwarg).
+    """A copy of ``entry`` with ``KEY=VALUE`` items set (``env_kwargs.KEY=VALUE`` for an env kwarg,
+    ``curriculum.KEY=VALUE`` for a keyword of the entry's ``CurriculumCallback``).
 
     Values are read as YAML scalars (``0.3``, ``true``, ``normal``); ``policy_kwargs`` values are
     parsed like the file's.
 
     >>> apply_overrides({"gamma": 0.9, "env_kwargs": {"num_stages": 15}}, ["gamma=0.95", "env_kwargs.num_stages=25"])
     {'gamma': 0.95, 'env_kwargs': {'num_stages': 25}}
+    >>> apply_overrides({"callback": [{CURRICULUM_CALLBACK: {"threshold": 0.8}}]}, ["curriculum.gate=relative"])
+    {'callback': [{'dgql_sb3.callbacks.CurriculumCallback': {'threshold': 0.8, 'gate': 'relative'}}]}
 
     Raises:
-        ValueError: an item without ``=``.
+        ValueError: an item without ``=``, or a ``curriculum.`` item for an entry without a curriculum.
     """
     entry = {**entry, "env_kwargs": dict(entry.get("env_kwargs", {}))} if "env_kwargs" in entry else dict(entry)
+    if "callback" in entry:  # copied down to the kwargs, so the caller's entry stays as it was
+        entry["callback"] = [{name: dict(kwargs or {}) for name, kwargs in item.items()} for item in entry["callback"]]
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"an override must read KEY=VALUE (or env_kwargs.KEY=VALUE), got {item!r}")
+            raise ValueError(
+                f"an override must read KEY=VALUE (or env_kwargs.KEY=VALUE, curriculum.KEY=VALUE), got {item!r}"
+            )
         value = yaml.safe_load(text)
         if key == "policy_kwargs" and isinstance(value, str):
             value = parse_kwargs_string(value)
         if key.startswith("env_kwargs."):
             entry.setdefault("env_kwargs", {})[key.removeprefix("env_kwargs.")] = value
+        elif key.startswith("curriculum."):
+            curricula = [kwargs for c in entry.get("callback", []) for name, kwargs in c.items()
+                         if name == CURRICULUM_CALLBACK]  # fmt: skip
+            if not curricula:
+                raise ValueError(f"{item!r}: this entry has no {CURRICULUM_CALLBACK} in its callback list")
+            for kwargs in curricula:
+                kwargs[key.removeprefix("curriculum.")] = value
         else:
             entry[key] = value
     return entry
