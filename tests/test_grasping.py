@@ -203,8 +203,12 @@ def test_a_dry_run_lists_the_jobs_to_run_with_their_cost_and_writes_nothing(
     assert f"~{cpu_s['cql']:,.0f} CPU-s (mean of 1 of its other conditions)" in listed["cql__demos200__seed0"]
     assert "no finished job of sac" in listed["sac__demos100__seed0"]
     total = cpu_s["dgql"] + 3 * cpu_s["cql"]
-    summary = f"estimated: ~{total:,.0f} CPU-s (~{total / 3600:.1f} CPU-hours) for 4 jobs, 2 without an estimate"
-    assert summary in printed
+    # The printed total is rounded to whole seconds; summed in another order, a total at x.5 can round either way.
+    pattern = r"estimated: ~([\d,]+) CPU-s \(~([\d.]+) CPU-hours\) for 4 jobs, 2 without an estimate"
+    summary = re.search(pattern, printed)
+    assert summary is not None, printed
+    assert abs(int(summary[1].replace(",", "")) - total) <= 0.5 + 1e-6
+    assert abs(float(summary[2]) - total / 3600) <= 0.05 + 1e-9
     with pytest.raises(SystemExit):
         grasping.parse_args(["--dry-run", "--report-only"])
     assert "--dry-run lists jobs to run, --report-only runs none" in capsys.readouterr().err
