@@ -130,10 +130,11 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
         curriculum = [item for item in items if item.startswith("curriculum.")]
         if curriculum and method not in CURRICULUM_ENTRIES:
             raise ValueError(f"{curriculum[0]!r}: {method} has no curriculum (only {sorted(CURRICULUM_ENTRIES)} do)")
-        targets = [(grasping.METHOD_ENTRIES[method][0], [item for item in items if item not in curriculum])]
-        if curriculum:
-            targets.append((CURRICULUM_ENTRIES[method], curriculum))
-        for (algo, which), changes in targets:
+        targets: dict[tuple[str, str], list[str]] = {grasping.METHOD_ENTRIES[method][0]: []}
+        for item in items:  # dgql's and sac's curriculum lives in their own entry: one write of it
+            target = CURRICULUM_ENTRIES[method] if item in curriculum else grasping.METHOD_ENTRIES[method][0]
+            targets.setdefault(target, []).append(item)
+        for (algo, which), changes in targets.items():
             env_id = preset.plain_id if which == "plain" else preset.replay_id
             path = tmp / f"{algo}.yml"
             entries = yaml.safe_load(path.read_text())
