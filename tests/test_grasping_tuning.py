@@ -52,6 +52,7 @@ def test_the_report_lists_every_variant_with_its_changes(tuned: Path) -> None:
     assert len(rows) == 2
     default, norm = sorted(rows)  # "default" < "norm"
     assert "(the YAML as it is)" in default and "| 1 |" in default
+    assert all("| - |" in row for row in rows)  # BC has no curriculum
     assert "`learning_rate=0.002`" in norm and "| 2 |" in norm and "3 from 2,000,000" in norm
 
 
@@ -136,6 +137,8 @@ def test_a_guide_variant_can_give_its_curriculum_jsrls_relative_gate(tmp_path: P
     assert yaml.safe_load((folder / "hyperparams" / "bc.yml").read_text()) == yaml.safe_load(
         (grasping.HYPERPARAMS_DIR / "bc.yml").read_text())  # fmt: skip
     result = grasping.load_job_result(folder / "jobs" / "guide__demos100__seed0.json", QUICK)
+    (row,) = [line for line in (tmp_path / "tuning.md").read_text().splitlines() if line.startswith("| guide |")]
+    assert grasping_tuning.curriculum_summary(result["stage_curve"]) in row  # the report shows where it got to
     recorded = result["hyperparams"][f"qtopt.yml {QUICK.replay_id}"]["callback"][0]
     assert recorded["dgql_sb3.callbacks.CurriculumCallback"]["gate"] == "relative"
     # The stage moved back exactly where the relative gate says (beta x the best success so far, success > 0).
@@ -153,3 +156,19 @@ def test_curriculum_items_need_a_method_with_a_curriculum(tmp_path: Path) -> Non
     with pytest.raises(ValueError, match="bc has no curriculum"):
         grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "bc", "--variant", "gate",
                               "--set", "curriculum.gate=relative"])  # fmt: skip
+
+
+def test_a_guide_variant_can_change_its_learner_apart_from_its_clone(tmp_path: Path) -> None:
+    """``learner.KEY=VALUE`` changes the guide's QT-Opt learner (qtopt.yml's plain entry), and the job reads it."""
+    folder = tmp_path / "hyperparams"
+    grasping_tuning.write_variant_hyperparams(folder, "guide", QUICK, ("learner.gamma=0.95", "learning_rate=0.002"))
+    shipped = {name: yaml.safe_load((grasping.HYPERPARAMS_DIR / name).read_text()) for name in ("qtopt.yml", "bc.yml")}
+    written = {name: yaml.safe_load((folder / name).read_text()) for name in ("qtopt.yml", "bc.yml")}
+    assert written["qtopt.yml"][QUICK.plain_id] == {**shipped["qtopt.yml"][QUICK.plain_id], "gamma": 0.95}
+    assert written["qtopt.yml"][QUICK.replay_id] == shipped["qtopt.yml"][QUICK.replay_id]
+    assert written["bc.yml"][QUICK.plain_id] == {**shipped["bc.yml"][QUICK.plain_id], "learning_rate": 0.002}
+    read = grasping.job_hyperparams(grasping.Job("guide", "demos100", 0), QUICK, folder)
+    assert read[f"qtopt.yml {QUICK.plain_id}"]["gamma"] == 0.95  # what the guide's job records and learns with
+    with pytest.raises(ValueError, match="only \\['guide'\\] have a learner"):
+        grasping_tuning.write_variant_hyperparams(tmp_path / "dgql", "dgql", QUICK, ("learner.gamma=0.95",))
+    assert not (tmp_path / "dgql").exists()  # all or nothing

@@ -21,7 +21,8 @@ items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs=
 and, for the methods with a curriculum, ``curriculum.KEY=VALUE`` for its ``CurriculumCallback``
 (``dgql`` and ``sac``: in their own entry; ``guide``: in DGQL's Replay-id entry, which its curriculum
 reads): ``--method guide --variant gate-relative --set curriculum.gate=relative`` runs the guide with
-JSRL's relative gate.
+JSRL's relative gate. The guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose
+entry is ``qtopt.yml``'s plain one): ``--method guide --variant learner-gamma0.95 --set learner.gamma=0.95``.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ VALIDATION_SEED_START = 2_000_000
 #: The YAML entry whose ``CurriculumCallback`` a method's curriculum runs with (``curriculum.KEY=VALUE``
 #: items): the guide's curriculum is DGQL's (its Replay-id entry), its own entry is its clone's.
 CURRICULUM_ENTRIES = {"dgql": ("qtopt", "replay"), "sac": ("sac_dgql", "replay"), "guide": ("qtopt", "replay")}
+#: The YAML entry of a method's RL learner where it is not the method's own entry (``learner.KEY=VALUE``
+#: items): the guide's own entry is its clone's (``bc.yml``), its learner is QT-Opt's plain entry.
+LEARNER_ENTRIES = {"guide": ("qtopt", "plain")}
 
 
 @dataclasses.dataclass
@@ -75,7 +79,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
                         help="name of this variant (a folder name; 'default': no --set items)")  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs, "
-                             "curriculum.KEY=VALUE for its curriculum callback)")  # fmt: skip
+                             "curriculum.KEY=VALUE for its curriculum callback, learner.KEY=VALUE for the "
+                             "guide's QT-Opt learner)")  # fmt: skip
     parser.add_argument("--preset", choices=("cpu", "paper"), default=defaults.preset, help="the suite's preset")
     parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
     parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
@@ -130,8 +135,15 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
         curriculum = [item for item in items if item.startswith("curriculum.")]
         if curriculum and method not in CURRICULUM_ENTRIES:
             raise ValueError(f"{curriculum[0]!r}: {method} has no curriculum (only {sorted(CURRICULUM_ENTRIES)} do)")
+        learner = [item for item in items if item.startswith("learner.")]
+        if learner and method not in LEARNER_ENTRIES:
+            raise ValueError(f"{learner[0]!r}: only {sorted(LEARNER_ENTRIES)} have a learner apart from their own "
+                             f"entry; give {method}'s learner items without 'learner.'")  # fmt: skip
         targets: dict[tuple[str, str], list[str]] = {grasping.METHOD_ENTRIES[method][0]: []}
         for item in items:  # dgql's and sac's curriculum lives in their own entry: one write of it
+            if item in learner:
+                targets.setdefault(LEARNER_ENTRIES[method], []).append(item.removeprefix("learner."))
+                continue
             target = CURRICULUM_ENTRIES[method] if item in curriculum else grasping.METHOD_ENTRIES[method][0]
             targets.setdefault(target, []).append(item)
         for (algo, which), changes in targets.items():
@@ -150,6 +162,18 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
     tmp.rename(folder)
 
 
+def curriculum_summary(stage_curve: list[list[float]]) -> str:
+    """A job's curriculum in a few numbers: the stage of its last check, the lowest stage it checked, and
+    the mean success over its checks (each at the stage it was then at).
+
+    >>> curriculum_summary([[500, 24, 0.1], [1000, 23, 0.0], [1500, 23, 0.5]])
+    'stage 23, lowest 23, mean 0.20'
+    """
+    stages = [int(stage) for _steps, stage, _success in stage_curve]
+    mean = float(np.mean([success for _steps, _stage, success in stage_curve]))
+    return f"stage {stages[-1]}, lowest {min(stages)}, mean {mean:.2f}"
+
+
 def write_report(out: Path) -> list[dict[str, Any]]:
     """``out/tuning.md``: a row per (method, variant) with its validation success over seeds."""
     rows = []
@@ -162,7 +186,9 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         lasts = [float(np.mean([s for _steps, s in r["curve"][-grasping.LAST_CHECKS :]])) for r in runs]
         rows.append({**variant, "seeds": len(runs), "final": finals, "last": lasts,
                      "budget": runs[0]["preset"]["budget"], "scenes": runs[0].get("true_start_scenes"),
-                     "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs]))})  # fmt: skip
+                     "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs])),
+                     "curriculum": [curriculum_summary(r["stage_curve"]) for r in runs
+                                    if r.get("stage_curve")]})  # fmt: skip
     lines = [
         "# Tuning on validation scenes", "",
         "True-start success on validation scenes (seeds from 2,000,000: neither the held-out scenes the suite "
@@ -170,8 +196,8 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         f"{grasping.LAST_CHECKS} checks. Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
         "each variant's YAML is in `<method>/<variant>/hyperparams/`.", "",
         "| method | variant | changes | condition | seeds | preset budget (env steps) | scenes | success | "
-        f"last {grasping.LAST_CHECKS} checks | CPU-s/job |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"last {grasping.LAST_CHECKS} checks | curriculum: stage at the end, lowest, mean stage success | CPU-s/job |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for row in rows:
         changes = ", ".join(f"`{item}`" for item in row["set"]) or "(the YAML as it is)"
@@ -179,7 +205,8 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         lines.append(
             f"| {row['method']} | {row['variant']} | {changes} | {row['condition']} | {row['seeds']} | "
             f"{row['budget']:,} | {scenes} | {np.mean(row['final']):.2f} ± {np.std(row['final']):.2f} | "
-            f"{np.mean(row['last']):.2f} ± {np.std(row['last']):.2f} | {row['cpu_s']:,.0f} |"
+            f"{np.mean(row['last']):.2f} ± {np.std(row['last']):.2f} | "
+            f"{'; '.join(row['curriculum']) or '-'} | {row['cpu_s']:,.0f} |"
         )
     out.mkdir(parents=True, exist_ok=True)
     (out / "tuning.md").write_text("\n".join(lines) + "\n")
