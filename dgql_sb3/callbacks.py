@@ -191,6 +191,8 @@ class CurriculumCallback(BaseCallback):
         self.eval_env: VecEnv | None = None
         self.stage = -1
         self.eval_steps = 0
+        #: Replay steps before a resume from a checkpoint (the new envs count from 0 again).
+        self.replay_steps_offset = 0
         self.history: list[CurriculumRecord] = []
         self._outcomes: deque[bool] = deque(maxlen=window)
         self._episode_start_stage: np.ndarray = np.zeros(0, dtype=np.int64)
@@ -255,9 +257,9 @@ class CurriculumCallback(BaseCallback):
         return list(self._outcomes)
 
     def replay_steps(self) -> int:
-        """Env steps replayed so far in all training envs."""
+        """Env steps replayed so far in all training envs (with those before a resume)."""
         assert self.training_env is not None
-        return int(sum(self.training_env.get_attr("total_replay_steps")))
+        return self.replay_steps_offset + int(sum(self.training_env.get_attr("total_replay_steps")))
 
     def restored_starts(self) -> int:
         """Resets of all training envs that restored a pooled start instead of replaying (start reuse)."""

@@ -411,3 +411,46 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
         summary = re.search(rf"command {variant}\s+\(1 seeds\): closes where the expert starts to (\d\.\d\d) ± 0\.00, "
                             r"success (\d\.\d\d)", result.stdout)  # fmt: skip
         assert summary and 0 <= float(summary.group(1)) <= 1 and float(summary.group(2)) in (0.0, 1.0)
+
+
+@pytest.mark.parametrize("method", ["dgql", "awac"])  # a curriculum (replay steps, stage), a demo buffer (offline)
+def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    command = [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--methods", method,
+               "--conditions", "demos100", "--seeds", "1", "--budget", "3000", "--checkpoint-every", "1000",
+               "--no-progress", "--out", str(tmp_path)]  # fmt: skip
+    checkpoints = tmp_path / "jobs" / ".checkpoints" / f"{method}__demos100__seed0"
+    # start_new_session: SIGKILL to the whole group, the suite and its worker, as a machine shut down does.
+    suite = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and suite.poll() is None and not list(checkpoints.glob("*/state.json")):
+        time.sleep(0.1)
+    os.killpg(suite.pid, signal.SIGKILL)
+    suite.wait(timeout=30)
+    (saved,) = [json.loads(p.read_text()) for p in checkpoints.glob("*/state.json")]
+    assert not list((tmp_path / "jobs").glob("*.json")), "the job ended before it was killed"
+    assert 0 < saved["policy_steps"] <= saved["env_steps"] < 3000
+
+    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "1 jobs: 0 finished (skipped), 1 to run" in rerun.stdout
+    result = json.loads((tmp_path / "jobs" / f"{method}__demos100__seed0.json").read_text())
+    assert result["resumes"] == [{key: saved[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
+    assert result["curve"][: len(saved["curve"])] == saved["curve"]  # the checks before the cut are kept
+    assert [steps for steps, _success in result["curve"]] == sorted({s for s, _ in result["curve"]})
+    assert result["env_steps"] == result["policy_steps"] + result["replay_steps"] + result["eval_steps"] >= 3000
+    assert result["policy_steps"] > saved["policy_steps"] and result["cpu_s"] >= saved["cpu_s"]
+    assert result["replay_steps"] >= saved["replay_steps"] and result["eval_steps"] >= saved["eval_steps"]
+    if method == "dgql":
+        assert saved["replay_steps"] > 0 and saved["history"]
+        history_steps = [point[0] for point in result["stage_curve"]]
+        assert history_steps == sorted(history_steps) and len(result["stage_curve"]) > len(saved["history"])
+        stages = [stage for _steps, stage, _success in result["stage_curve"]]  # resumed at its stage, not the top
+        assert stages == sorted(stages, reverse=True)
+    else:
+        assert result["offline_gradient_steps"] == QUICK.offline_steps and result["replay_steps"] == 0
+    assert not checkpoints.exists()  # removed once the job file is written

@@ -3,7 +3,9 @@
 ``python -m dgql_sb3.experiments.grasping --preset cpu`` trains every (method, condition, seed) of
 the comparison on BinGrasp as one job, each writing ``<out>/jobs/<method>__<condition>__seed<k>.json``
 when it ends. Rerunning the command skips finished jobs, so the suite can be completed over
-several sittings and a crash loses one job only. ``grasping.json``, ``grasping.md`` and
+several sittings and a crash loses one job only. A running job also writes a checkpoint every
+50,000 env steps (``--checkpoint-every``; :mod:`dgql_sb3.experiments.job_checkpoint`): a job cut off
+resumes from its newest one when the command is run again. ``grasping.json``, ``grasping.md`` and
 ``grasping.png`` are rebuilt from the job files at the end of every run (a partial suite gives a
 partial table); ``--report-only`` rebuilds them without running anything.
 
@@ -41,6 +43,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import threading
 import time
 import warnings
@@ -64,7 +67,7 @@ from tqdm import tqdm
 import dgql_envs
 from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
-from dgql_sb3.callbacks import CurriculumCallback
+from dgql_sb3.callbacks import CurriculumCallback, CurriculumRecord
 from dgql_sb3.experiments.bingrasp_run import (
     HELD_OUT_SEED_START,
     build_callbacks,
@@ -72,6 +75,7 @@ from dgql_sb3.experiments.bingrasp_run import (
     write_json_atomically,
 )
 from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, model_kwargs, normalize_kwargs, read_hyperparams
+from dgql_sb3.experiments.job_checkpoint import CHECKPOINT_EVERY, RESUME_SEED_STRIDE, JobCheckpoint
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
 CONDITIONS = ("demos100", "demos1000", "scenes100", "demos200", "demos2000", "demos20000")
@@ -164,6 +168,7 @@ class Args:
     report_only: bool = False
     dry_run: bool = False
     save_models: bool = False
+    checkpoint_every: int = CHECKPOINT_EVERY
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -229,6 +234,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         help="also save each job's final model (OUT/models/JOB.zip, and JOB.vecnormalize.pkl where the "
         "entry normalizes), e.g. for python -m dgql_sb3.experiments.stage_probe; not part of the results",
     )
+    add_checkpoint_argument(parser, defaults.checkpoint_every)
     parser.add_argument(
         "--report-only",
         action="store_true",
@@ -244,6 +250,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
     seed_list = checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions, "seed_list": seed_list})
+    if args.checkpoint_every < 0:
+        parser.error("--checkpoint-every must be >= 0 (0: no checkpoints)")
     if args.dry_run and args.report_only:
         parser.error("--dry-run lists jobs to run, --report-only runs none: give one")
     if args.quick and args.out is None:
@@ -251,6 +259,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.seeds < 1 or args.workers < 1 or (args.budget is not None and args.budget < 1):
         parser.error("--seeds, --workers and --budget must be >= 1")
     return args  # fmt: skip
+
+
+def add_checkpoint_argument(parser: argparse.ArgumentParser, default: int) -> None:
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=default, metavar="ENV_STEPS",
+        help="env steps between a job's checkpoints (OUT/jobs/.checkpoints/; a job cut off resumes from its "
+        "newest when run again; 0: none)",
+    )  # fmt: skip
 
 
 def add_seed_arguments(parser: argparse.ArgumentParser, default: int, of: str) -> None:
@@ -421,24 +437,44 @@ def preset_record(preset: Preset) -> dict[str, Any]:
 
 
 class JobRecorder(BaseCallback):
-    """Charges env steps to the budget, evaluates from the true start on the held-out scenes, stops at the budget."""
+    """Charges env steps to the budget, evaluates from the true start on the held-out scenes, stops at the budget.
+
+    With ``checkpoint``, it also writes a checkpoint every ``checkpoint_every`` env steps (its own
+    counters, the curriculum's, and ``extra_state()``); ``resumed`` is the state of the checkpoint a
+    resumed job starts from (its counters carried on, no second evaluation at the start).
+    """
 
     def __init__(
         self, budget: int, every: int, eval_env: gym.Env[Any, Any], seeds: list[int],
-        curriculum: CurriculumCallback | None, bar: tqdm[Any],
+        curriculum: CurriculumCallback | None, bar: tqdm[Any], checkpoint: JobCheckpoint | None = None,
+        checkpoint_every: int = CHECKPOINT_EVERY, resumed: dict[str, Any] | None = None,
+        extra_state: Callable[[], dict[str, Any]] = dict,
     ) -> None:  # fmt: skip
         super().__init__()
         self.budget, self.every, self.eval_env, self.seeds = budget, every, eval_env, seeds
         self.curriculum, self.bar = curriculum, bar
+        self.checkpoint, self.checkpoint_every, self.extra_state = checkpoint, checkpoint_every, extra_state
         self.curve: list[list[float]] = []
         self.true_start_steps = 0
         self._next_eval = 0
+        self._next_checkpoint = checkpoint_every
+        self.replay_offset = 0
+        self.resumed = resumed is not None
+        if resumed is not None:
+            self.curve = [list(point) for point in resumed["curve"]]
+            self.true_start_steps = int(resumed["true_start_steps"])
+            self._next_eval, self._next_checkpoint = int(resumed["next_eval"]), int(resumed["next_checkpoint"])
+            self.replay_offset = int(resumed["replay_steps"])
+            if curriculum is not None:
+                curriculum.replay_steps_offset = self.replay_offset
+                curriculum.eval_steps = int(resumed["eval_steps"])
+                curriculum.history = [CurriculumRecord(**record) for record in resumed["history"]]
 
     def replay_steps(self) -> int:
         assert self.training_env is not None
         if not self.training_env.has_attr("total_replay_steps"):
-            return 0
-        return int(sum(self.training_env.get_attr("total_replay_steps")))
+            return self.replay_offset
+        return self.replay_offset + int(sum(self.training_env.get_attr("total_replay_steps")))
 
     def eval_steps(self) -> int:
         return 0 if self.curriculum is None else self.curriculum.eval_steps
@@ -452,8 +488,9 @@ class JobRecorder(BaseCallback):
         self.curve.append([self.env_steps(), success])
 
     def _on_training_start(self) -> None:
-        self.evaluate()
-        self._next_eval = self.every
+        if not self.resumed:
+            self.evaluate()
+            self._next_eval = self.every
 
     def _on_step(self) -> bool:
         env_steps = self.env_steps()
@@ -461,7 +498,20 @@ class JobRecorder(BaseCallback):
         if env_steps >= self._next_eval:
             self.evaluate()
             self._next_eval = (env_steps // self.every + 1) * self.every
+        due = self.checkpoint is not None and self.checkpoint_every > 0
+        if due and self._next_checkpoint <= env_steps < self.budget:
+            self._next_checkpoint = (env_steps // self.checkpoint_every + 1) * self.checkpoint_every
+            self.save_checkpoint()
         return env_steps < self.budget
+
+    def save_checkpoint(self) -> None:
+        assert self.checkpoint is not None
+        history = [] if self.curriculum is None else [dataclasses.asdict(r) for r in self.curriculum.history]
+        self.checkpoint.save(self.model, {  # type: ignore[arg-type]
+            "replay_steps": self.replay_steps(), "eval_steps": self.eval_steps(), "curve": self.curve,
+            "true_start_steps": self.true_start_steps, "next_eval": self._next_eval,
+            "next_checkpoint": self._next_checkpoint, "history": history, **self.extra_state(),
+        })  # fmt: skip
 
 
 def make_bc(entry: dict[str, Any], env: gym.Env, demos: Any, seed: int, device: str = "cpu", **kwargs: Any) -> BC:
@@ -480,13 +530,18 @@ def make_bc(entry: dict[str, Any], env: gym.Env, demos: Any, seed: int, device: 
 
 
 def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
-            folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None) -> dict[str, Any]:  # fmt: skip
+            folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None,
+            checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
 
     With ``save_models``, the final model also goes to ``out/models/<job>.zip`` (its VecNormalize
     statistics beside it as ``<job>.vecnormalize.pkl``): the policy the last true-start check measured.
     ``folder`` holds the YAML files to read, ``scene_seeds`` the true-start scenes instead of the
     held-out ones (both for tuning: :mod:`dgql_sb3.experiments.grasping_tuning`).
+
+    A job with env steps writes a checkpoint every ``checkpoint_every`` env steps (0: none) under
+    ``out/jobs/.checkpoints/<job>/`` and, when run again after it was cut off, resumes from the newest
+    one (:mod:`dgql_sb3.experiments.job_checkpoint`; ``"resumes"`` in the result).
     """
     th.set_num_threads(1)
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -498,6 +553,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     bar = tqdm(total=preset.budget, desc=job.name, position=bar_position, leave=False,
                disable=bar_position is None, unit="step")  # fmt: skip
     offline_steps = 0
+    resumes: list[dict[str, Any]] = []
     algo_cls: type[OffPolicyAlgorithm]
     if job.method in ("bc", "guide"):
         entry = hyperparams(preset, "bc", preset.plain_id, folder)
@@ -547,21 +603,44 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
                 env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0, **observation}
             baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
             algo_cls = baselines[job.method]
-        env = make_vec_env(env_id, n_envs=1, seed=job.seed, env_kwargs=env_kwargs)
+        checkpoint = JobCheckpoint(out / "jobs" / ".checkpoints" / job.name, {
+            "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
+            "true_start_scenes": seeds,
+        })  # fmt: skip
+        latest = checkpoint.latest() if checkpoint_every > 0 else None
+        resumed = None if latest is None else latest[1]
+        if resumed is not None:
+            resumes = [*resumed["resumes"], {key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
+            cpu_start -= resumed["cpu_s"]  # CPU and wall time count over all the job's sittings
+            start -= resumed["wall_s"]
+        # A resumed job's envs and random streams start from new seeds: its training scenes do not repeat.
+        env_seed = job.seed + RESUME_SEED_STRIDE * len(resumes)
+        env = make_vec_env(env_id, n_envs=1, seed=env_seed, env_kwargs=env_kwargs)
         normalize = normalize_kwargs(entry)
-        if normalize is not None:  # rl_zoo3's `normalize` key; true-start evaluations use its statistics
-            env = VecNormalize(env, **normalize)
-        kwargs = model_kwargs(entry, drop=("demos",), n_actions=int(np.prod(env.action_space.shape or ())))
-        if "demos" in entry:
-            kwargs["demos"] = entry["demos"]
-        model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)
+        if latest is not None:
+            model, env = JobCheckpoint.restore(latest[0], latest[1], algo_cls, env, preset.device, env_seed)
+        else:
+            if normalize is not None:  # rl_zoo3's `normalize` key; true-start evaluations use its statistics
+                env = VecNormalize(env, **normalize)
+            kwargs = model_kwargs(entry, drop=("demos",), n_actions=int(np.prod(env.action_space.shape or ())))
+            if "demos" in entry:
+                kwargs["demos"] = entry["demos"]
+            model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)
         offline_steps = offline_steps or int(entry.get("offline_steps", 0))
         callbacks = build_callbacks(entry)
         curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
         curriculum = curricula[0] if curricula else None
-        recorder = JobRecorder(preset.budget, preset.true_start_every, eval_env, seeds, curriculum, bar)
-        # The budget caps policy steps too, so exploration schedules run over the budget.
-        model.learn(preset.budget, callback=CallbackList([*callbacks, recorder]))
+
+        def extra_state() -> dict[str, Any]:
+            return {"env_steps": recorder.env_steps(), "cpu_s": round(time.process_time() - cpu_start, 1),
+                    "wall_s": round(time.perf_counter() - start, 1), "resumes": resumes}  # fmt: skip
+
+        recorder = JobRecorder(preset.budget, preset.true_start_every, eval_env, seeds, curriculum, bar,
+                               checkpoint, checkpoint_every, resumed, extra_state)  # fmt: skip
+        # The budget caps policy steps too, so exploration schedules run over the budget (a resumed job
+        # learns the rest of it, its schedules where they were).
+        model.learn(preset.budget - model.num_timesteps, callback=CallbackList([*callbacks, recorder]),
+                    reset_num_timesteps=resumed is None)  # fmt: skip
         if recorder.curve[-1][0] != recorder.env_steps():
             recorder.evaluate()
         curve, success, true_start_steps = recorder.curve, recorder.curve[-1][1], recorder.true_start_steps
@@ -591,7 +670,11 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     }  # fmt: skip
     if scene_seeds is not None:  # not the held-out scenes: say which
         result["true_start_scenes"] = [seeds[0], len(seeds)]
+    if resumes:  # [{policy_steps, env_steps, cpu_s}] of each checkpoint the job resumed from
+        result["resumes"] = resumes
     write_json_atomically(out / "jobs" / f"{job.name}.json", result)
+    if job.method != "bc":
+        checkpoint.remove()
     return result
 
 
@@ -810,11 +893,13 @@ def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress
 
 
 def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
-            on_done: Callable[[Job, BaseException | None], None], save_models: bool = False) -> None:  # fmt: skip
+            on_done: Callable[[Job, BaseException | None], None], save_models: bool = False,
+            checkpoint_every: int = CHECKPOINT_EVERY) -> None:  # fmt: skip
     """The jobs as Ray tasks, their files written here.
 
     One CPU per job, and one GPU too where the preset's device is not ``"cpu"`` and the cluster has GPUs.
-    Saved models (``save_models``) stay on the node that ran the job (under the same ``out`` path).
+    Saved models (``save_models``) and checkpoints stay on the node that ran the job (under the same
+    ``out`` path): a job resumes from its checkpoint where it runs on that node again (or a shared disk).
     """
     try:
         import ray
@@ -825,7 +910,8 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
         ray.init(num_cpus=workers) if address == "local" else ray.init(address=address)
     gpus = 1 if preset.device != "cpu" and ray.cluster_resources().get("GPU", 0) > 0 else 0
     task = ray.remote(num_cpus=1, num_gpus=gpus)(run_job)
-    pending = {task.remote(job, preset, out.resolve(), None, save_models): job for job in jobs}
+    pending = {task.remote(job, preset, out.resolve(), None, save_models, checkpoint_every=checkpoint_every): job
+               for job in jobs}  # fmt: skip
     try:
         while pending:
             (ref,), _ = ray.wait(list(pending), num_returns=1)
@@ -861,6 +947,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
     for job in done:  # refuse another preset's files, and jobs of other hyperparameters
         check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
+        shutil.rmtree(out / "jobs" / ".checkpoints" / job.name, ignore_errors=True)  # cut off before its cleanup
     todo = [job for job in jobs if job not in done]
     print(f"{len(jobs)} jobs: {len(done)} finished (skipped), {len(todo)} to run; results in {out}")
     if args.dry_run:
@@ -876,9 +963,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             tqdm.write(f"{job.name} failed: {error!r}")
 
     if todo and args.ray_address is not None:
-        run_ray(todo, preset, out, args.ray_address, args.workers, on_done, args.save_models)
+        run_ray(todo, preset, out, args.ray_address, args.workers, on_done, args.save_models, args.checkpoint_every)
     elif todo:
-        run_local(todo, preset, out, args.workers, args.progress, on_done, args.save_models)
+        run_local(todo, preset, out, args.workers, args.progress, on_done, args.save_models,
+                  checkpoint_every=args.checkpoint_every)  # fmt: skip
     overall.close()
     runs = write_report(out, preset)
     print(f"wrote {out / 'grasping.md'} ({len(runs)} runs)")

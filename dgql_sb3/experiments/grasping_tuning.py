@@ -69,6 +69,7 @@ class Args:
     out: Path = Path("docs/grasping/tuning")
     report_only: bool = False
     save_models: bool = False
+    checkpoint_every: int = grasping.CHECKPOINT_EVERY
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -97,6 +98,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--report-only", action="store_true", help="rebuild tuning.md without running jobs")
     parser.add_argument("--save-models", action="store_true",
                         help="also save each job's final model (<variant>/models/), for the stage probe")  # fmt: skip
+    grasping.add_checkpoint_argument(parser, defaults.checkpoint_every)
     parsed = vars(parser.parse_args(argv))
     seed_list = grasping.checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "set": tuple(parsed["set"]), "seed_list": seed_list})
@@ -106,6 +108,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         parser.error("--seeds, --workers and --scenes must be >= 1")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be >= 1")
+    if args.checkpoint_every < 0:
+        parser.error("--checkpoint-every must be >= 0 (0: no checkpoints)")
     if args.variant == "default" and args.set:
         parser.error("the variant 'default' is the YAML as it is: name a variant for --set items")
     if not args.variant or "/" in args.variant or args.variant.startswith("."):
@@ -249,7 +253,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
 
     if todo:
         grasping.run_local(todo, preset, folder, args.workers, False, on_done, args.save_models,
-                           folder=yaml_folder, scene_seeds=seeds)  # fmt: skip
+                           folder=yaml_folder, scene_seeds=seeds, checkpoint_every=args.checkpoint_every)  # fmt: skip
     rows = write_report(args.out)
     print(f"wrote {args.out / 'tuning.md'} ({len(rows)} variants)")
     if failed:

@@ -1,0 +1,119 @@
+"""Checkpoints of a grasping job: a job cut off (a crash, a machine shut down) resumes from its last one.
+
+Every ``every`` env steps a running job of :mod:`dgql_sb3.experiments.grasping` writes a checkpoint
+under ``<out>/jobs/.checkpoints/<job>/<policy steps>/``:
+
+* ``model.zip``: weights, optimizers, the step count, and the curriculum's stage, best success and
+  window (the :class:`~dgql_sb3.callbacks.CurriculumCallback` keeps them on the model);
+* ``vecnormalize.pkl`` where the entry normalizes; ``buffer.pkl``, the replay buffer (with the demo
+  part of a demo-mix buffer);
+* ``state.json``, written last: what is not on the model (replayed and curriculum-evaluation steps,
+  the true-start curve, the curriculum's history, CPU and wall time so far) and the job's identity
+  (its preset and YAML entries), so a checkpoint of other settings is refused.
+
+Rerunning the job resumes from the newest complete checkpoint; its result file lists each resume
+under ``"resumes"`` and the checkpoints are removed when it ends. A resumed job is not bit-identical
+to an uninterrupted one: its envs and random streams restart from new seeds (so the training
+scenes do not repeat), and what happened after the checkpoint (at most ``every`` env steps) is done
+again. A checkpoint is the size of the replay buffer (~100 MB for 200,000 state transitions).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+from dgql_sb3.experiments.bingrasp_run import write_json_atomically
+
+#: Env steps between a job's checkpoints (``--checkpoint-every``; 0 turns them off).
+CHECKPOINT_EVERY = 50_000
+#: A resumed job's envs and random streams are seeded ``job seed + RESUME_SEED_STRIDE x resumes``:
+#: new scenes, still far below the held-out (1,000,000 on) and validation (2,000,000 on) scene seeds.
+RESUME_SEED_STRIDE = 100_000
+
+
+def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+class JobCheckpoint:
+    """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume."""
+
+    def __init__(self, folder: Path, identity: dict[str, Any]) -> None:
+        self.folder = folder
+        self.identity = json.loads(json.dumps(identity, default=str))  # as it reads back from state.json
+
+    def _complete(self) -> list[Path]:
+        """The checkpoints whose ``state.json`` was written (the last file of one), oldest first."""
+        if not self.folder.is_dir():
+            return []
+        found = [p for p in self.folder.iterdir() if p.is_dir() and p.name.isdigit() and (p / "state.json").is_file()]
+        return sorted(found, key=lambda p: int(p.name))
+
+    def latest(self) -> tuple[Path, dict[str, Any]] | None:
+        """The newest complete checkpoint and its state, or ``None``.
+
+        Raises:
+            ValueError: the checkpoint was written with another preset or other YAML entries.
+        """
+        complete = self._complete()
+        if not complete:
+            return None
+        path = complete[-1]
+        state: dict[str, Any] = json.loads((path / "state.json").read_text())
+        if state.get("identity") != self.identity:
+            raise ValueError(
+                f"{path} is a checkpoint of this job with another preset or other YAML entries than now; "
+                f"delete {self.folder} to start the job anew"
+            )
+        return path, state
+
+    def save(self, model: OffPolicyAlgorithm, state: dict[str, Any]) -> Path:
+        """Model, statistics and buffer, then ``state.json``; older checkpoints are removed after it."""
+        path = self.folder / str(model.num_timesteps)
+        path.mkdir(parents=True, exist_ok=True)
+        _replace_atomically(path / "model.zip", model.save)
+        statistics = model.get_vec_normalize_env()
+        if statistics is not None:
+            _replace_atomically(path / "vecnormalize.pkl", lambda tmp: statistics.save(str(tmp)))
+        _replace_atomically(path / "buffer.pkl", model.save_replay_buffer)
+        write_json_atomically(path / "state.json", {"identity": self.identity, "policy_steps": model.num_timesteps,
+                                                    **state})  # fmt: skip
+        for old in self._complete()[:-1]:
+            shutil.rmtree(old, ignore_errors=True)
+        return path
+
+    @staticmethod
+    def restore(
+        path: Path, state: dict[str, Any], algo_cls: type[OffPolicyAlgorithm], env: VecEnv, device: str, seed: int
+    ) -> tuple[OffPolicyAlgorithm, VecEnv]:
+        """The model of the checkpoint at ``path`` on ``env`` behind its saved statistics (the env returned
+        beside it), its buffer loaded.
+
+        ``seed`` reseeds the model's random streams (torch, numpy, its action space).
+        """
+        if (path / "vecnormalize.pkl").is_file():
+            env = VecNormalize.load(str(path / "vecnormalize.pkl"), env)
+        model = algo_cls.load(path / "model.zip", env=env, device=device)
+        if model.num_timesteps != state["policy_steps"]:
+            raise ValueError(f"{path / 'model.zip'} holds {model.num_timesteps} policy steps, its state.json "
+                             f"{state['policy_steps']}: a damaged checkpoint; delete it")  # fmt: skip
+        model.load_replay_buffer(path / "buffer.pkl")
+        if hasattr(model, "_demos_added"):  # the buffer holds the demos already (DemoLearnerMixin)
+            model._demos_added = True
+        model.seed = seed
+        model.set_random_seed(seed)
+        model._last_obs = None  # type: ignore[assignment]  # learn() resets the new envs
+        return model, env
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
