@@ -250,8 +250,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
     conditions = None if parsed["conditions"] is None else tuple(parsed["conditions"])
     seed_list = checked_seed_list(parser, parsed["seed_list"])
     args = Args(**{**parsed, "methods": tuple(parsed["methods"]), "conditions": conditions, "seed_list": seed_list})
-    if args.checkpoint_every < 0:
-        parser.error("--checkpoint-every must be >= 0 (0: no checkpoints)")
     if args.dry_run and args.report_only:
         parser.error("--dry-run lists jobs to run, --report-only runs none: give one")
     if args.quick and args.out is None:
@@ -261,9 +259,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return args  # fmt: skip
 
 
+def _checkpoint_interval(text: str) -> int:
+    every = int(text)
+    if every < 0:
+        raise argparse.ArgumentTypeError("must be >= 0 (0: no checkpoints)")
+    return every
+
+
 def add_checkpoint_argument(parser: argparse.ArgumentParser, default: int) -> None:
+    """``--checkpoint-every ENV_STEPS`` (>= 0), shared by this command and ``grasping_tuning``."""
     parser.add_argument(
-        "--checkpoint-every", type=int, default=default, metavar="ENV_STEPS",
+        "--checkpoint-every", type=_checkpoint_interval, default=default, metavar="ENV_STEPS",
         help="env steps between a job's checkpoints (OUT/jobs/.checkpoints/; a job cut off resumes from its "
         "newest when run again; 0: none)",
     )  # fmt: skip

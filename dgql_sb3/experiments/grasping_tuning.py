@@ -108,8 +108,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
         parser.error("--seeds, --workers and --scenes must be >= 1")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be >= 1")
-    if args.checkpoint_every < 0:
-        parser.error("--checkpoint-every must be >= 0 (0: no checkpoints)")
     if args.variant == "default" and args.set:
         parser.error("the variant 'default' is the YAML as it is: name a variant for --set items")
     if not args.variant or "/" in args.variant or args.variant.startswith("."):
