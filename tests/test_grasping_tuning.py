@@ -72,8 +72,12 @@ def test_a_normalized_clone_learns_on_the_statistics_of_its_demos(tuned: Path, t
 
 def test_rerunning_a_variant_skips_it_and_other_changes_need_another_name(tuned: Path, capsys) -> None:
     common = ["--quick", "--out", str(tuned), "--method", "bc", "--scenes", "3"]
+    stale = tuned / "bc" / "norm" / "jobs" / ".checkpoints" / "bc__demos100__seed0" / "50000"
+    stale.mkdir(parents=True)  # as a job cut off after its result file, before its cleanup, leaves it
+    (stale / "state.json").write_text("{}")
     grasping_tuning.main([*common, "--variant", "norm", "--set", NORMALIZE, "learning_rate=0.002", "--seeds", "2"])
     assert "bc norm: 2 of 2 jobs finished (skipped), 0 to run" in capsys.readouterr().out
+    assert not stale.parent.exists(), "a finished job's stale checkpoint is removed"
     with pytest.raises(SystemExit, match="give these --set items another --variant name"):
         grasping_tuning.main([*common, "--variant", "norm", "--set", "learning_rate=0.1"])
 

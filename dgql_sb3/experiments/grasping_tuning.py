@@ -240,6 +240,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     done = [job for job in jobs if (folder / "jobs" / f"{job.name}.json").is_file()]
     for job in done:
         grasping.check_finished_job(folder / "jobs" / f"{job.name}.json", job, preset, yaml_folder)
+        shutil.rmtree(folder / "jobs" / ".checkpoints" / job.name, ignore_errors=True)  # cut off before its cleanup
     todo = [job for job in jobs if job not in done]
     print(f"{args.method} {args.variant}: {len(done)} of {len(jobs)} jobs finished (skipped), {len(todo)} to run")
     failed = []
