@@ -437,6 +437,18 @@ def check_finished_job(path: Path, job: Job, preset: Preset, folder: Path = HYPE
         )
 
 
+def checkpoint_folder(out: Path, job: Job) -> Path:
+    """Where a running job of ``out`` keeps its checkpoints (:mod:`dgql_sb3.experiments.job_checkpoint`)."""
+    return out / "jobs" / ".checkpoints" / job.name
+
+
+def skip_finished_job(out: Path, job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> None:
+    """Check a finished job of ``out`` (:func:`check_finished_job`) and remove a checkpoint it left behind
+    (a job cut off after its result file was written, before its cleanup)."""
+    check_finished_job(out / "jobs" / f"{job.name}.json", job, preset, folder)
+    shutil.rmtree(checkpoint_folder(out, job), ignore_errors=True)
+
+
 def preset_record(preset: Preset) -> dict[str, Any]:
     """The preset as it reads back from a job file (JSON: tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
@@ -609,7 +621,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
                 env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0, **observation}
             baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
             algo_cls = baselines[job.method]
-        checkpoint = JobCheckpoint(out / "jobs" / ".checkpoints" / job.name, {
+        checkpoint = JobCheckpoint(checkpoint_folder(out, job), {
             "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
             "true_start_scenes": seeds,
         })  # fmt: skip
@@ -952,8 +964,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     observation_kwargs(preset)  # and if the methods' entries would see different observations
     done = [job for job in jobs if (out / "jobs" / f"{job.name}.json").is_file()]
     for job in done:  # refuse another preset's files, and jobs of other hyperparameters
-        check_finished_job(out / "jobs" / f"{job.name}.json", job, preset)
-        shutil.rmtree(out / "jobs" / ".checkpoints" / job.name, ignore_errors=True)  # cut off before its cleanup
+        skip_finished_job(out, job, preset)
     todo = [job for job in jobs if job not in done]
     print(f"{len(jobs)} jobs: {len(done)} finished (skipped), {len(todo)} to run; results in {out}")
     if args.dry_run:

@@ -239,8 +239,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     jobs = [grasping.Job(args.method, args.condition, seed) for seed in seed_list]
     done = [job for job in jobs if (folder / "jobs" / f"{job.name}.json").is_file()]
     for job in done:
-        grasping.check_finished_job(folder / "jobs" / f"{job.name}.json", job, preset, yaml_folder)
-        shutil.rmtree(folder / "jobs" / ".checkpoints" / job.name, ignore_errors=True)  # cut off before its cleanup
+        grasping.skip_finished_job(folder, job, preset, yaml_folder)
     todo = [job for job in jobs if job not in done]
     print(f"{args.method} {args.variant}: {len(done)} of {len(jobs)} jobs finished (skipped), {len(todo)} to run")
     failed = []
