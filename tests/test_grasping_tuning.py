@@ -54,6 +54,12 @@ def test_the_report_lists_every_variant_with_its_changes(tuned: Path) -> None:
     assert "(the YAML as it is)" in default and "| 1 |" in default
     assert all("| - |" in row for row in rows)  # BC has no curriculum
     assert "`learning_rate=0.002`" in norm and "| 2 |" in norm and "3 from 2,000,000" in norm
+    # The method's budget over its variants: 2 variants, 3 jobs, 1 on >= 2 seeds, both at the preset's budget.
+    (summary,) = [line for line in report.splitlines() if line.startswith("| **bc** |")]
+    jobs = [json.loads(p.read_text()) for p in sorted(tuned.glob("bc/*/jobs/*.json"))]
+    env_steps, cpu_h = sum(job["env_steps"] for job in jobs), sum(job["cpu_s"] for job in jobs) / 3600
+    assert summary == f"| **bc** | 2 | 3 | 1 | 2 | {env_steps:,} | {cpu_h:.1f} |"
+    assert report.index("## Tuning budget per method") < report.index("## Every variant") < report.index(default)
 
 
 def test_a_normalized_clone_learns_on_the_statistics_of_its_demos(tuned: Path, tmp_path: Path) -> None:

@@ -176,6 +176,26 @@ def curriculum_summary(stage_curve: list[list[float]]) -> str:
     return f"stage {stages[-1]}, lowest {min(stages)}, mean {mean:.2f}"
 
 
+def budget_summary(rows: list[dict[str, Any]]) -> list[str]:
+    """The tuning budget each method got, summed over its variants (rows of :func:`write_report`): how many
+    variants and jobs, how many variants ran on 2 or more seeds and at the preset's full budget, and the env
+    steps and CPU time of all its jobs together."""
+    lines = [
+        "## Tuning budget per method", "",
+        "| method | variants | jobs | variants on >= 2 seeds | variants at the full budget | env steps, all jobs | "
+        "CPU-hours, all jobs |",
+        "|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for method in sorted({row["method"] for row in rows}):
+        mine = [row for row in rows if row["method"] == method]
+        lines.append(
+            f"| **{method}** | {len(mine)} | {sum(row['seeds'] for row in mine)} | "
+            f"{sum(row['seeds'] >= 2 for row in mine)} | {sum(row['full_budget'] for row in mine)} | "
+            f"{sum(row['env_steps_total'] for row in mine):,} | {sum(row['cpu_s_total'] for row in mine) / 3600:.1f} |"
+        )
+    return lines
+
+
 def write_report(out: Path) -> list[dict[str, Any]]:
     """``out/tuning.md``: a row per (method, variant) with its validation success over seeds."""
     rows = []
@@ -189,6 +209,9 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         rows.append({**variant, "seeds": len(runs), "final": finals, "last": lasts,
                      "budget": runs[0]["preset"]["budget"], "scenes": runs[0].get("true_start_scenes"),
                      "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs])),
+                     "cpu_s_total": float(sum(r.get("cpu_s", 0) for r in runs)),
+                     "env_steps_total": int(sum(r["env_steps"] for r in runs)),
+                     "full_budget": runs[0]["preset"]["budget"] == grasping.PRESETS[runs[0]["preset"]["name"]].budget,
                      "curriculum": [curriculum_summary(r["stage_curve"]) for r in runs
                                     if r.get("stage_curve")]})  # fmt: skip
     lines = [
@@ -196,7 +219,10 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         "True-start success on validation scenes (seeds from 2,000,000: neither the held-out scenes the suite "
         "reports nor demo scenes) at the end of each job, mean ± std over seeds, and the mean of the last "
         f"{grasping.LAST_CHECKS} checks. Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
-        "each variant's YAML is in `<method>/<variant>/hyperparams/`.", "",
+        "each variant's YAML is in `<method>/<variant>/hyperparams/`. (DGQL's own tuning ran before this tool, "
+        "with `bingrasp_run`: docs/grasping/README.md, \"Tuning budget\".)", "",
+        *budget_summary(rows), "",
+        "## Every variant", "",
         "| method | variant | changes | condition | seeds | preset budget (env steps) | scenes | success | "
         f"last {grasping.LAST_CHECKS} checks | curriculum: stage at the end, lowest, mean stage success | CPU-s/job |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
