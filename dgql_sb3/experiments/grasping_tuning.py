@@ -188,10 +188,11 @@ def budget_summary(rows: list[dict[str, Any]]) -> list[str]:
     ]  # fmt: skip
     for method in sorted({row["method"] for row in rows}):
         mine = [row for row in rows if row["method"] == method]
+        cpu_hours = sum(row["cpu_s"] * row["seeds"] for row in mine) / 3600  # cpu_s: the mean over its seeds
         lines.append(
             f"| **{method}** | {len(mine)} | {sum(row['seeds'] for row in mine)} | "
             f"{sum(row['seeds'] >= 2 for row in mine)} | {sum(row['full_budget'] for row in mine)} | "
-            f"{sum(row['env_steps_total'] for row in mine):,} | {sum(row['cpu_s_total'] for row in mine) / 3600:.1f} |"
+            f"{sum(row['env_steps_total'] for row in mine):,} | {cpu_hours:.1f} |"
         )
     return lines
 
@@ -209,7 +210,6 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         rows.append({**variant, "seeds": len(runs), "final": finals, "last": lasts,
                      "budget": runs[0]["preset"]["budget"], "scenes": runs[0].get("true_start_scenes"),
                      "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs])),
-                     "cpu_s_total": float(sum(r.get("cpu_s", 0) for r in runs)),
                      "env_steps_total": int(sum(r["env_steps"] for r in runs)),
                      "full_budget": runs[0]["preset"]["budget"] == grasping.PRESETS[runs[0]["preset"]["name"]].budget,
                      "curriculum": [curriculum_summary(r["stage_curve"]) for r in runs
