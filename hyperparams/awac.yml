@@ -55,6 +55,10 @@ DGQL/BinGraspState-v0:
   demos: demos/bingrasp_100.npz
   demo_env_id: DGQL/BinGraspState-v0
   offline_steps: 5000
+  # Tuned on validation scenes (python -m dgql_sb3.experiments.grasping_tuning, docs/grasping/tuning/tuning.md):
+  # at the full budget, 0.1 gave 0.40 +- 0.05 at the end (2 seeds) where 1.0 (AWAC's default) gave 0.20,
+  # passing a rule written down before the runs (docs/grasping/README.md, AWAC's tuning budget).
+  awac_lambda: 0.1
   demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
   buffer_size: 200000

@@ -234,6 +234,10 @@ def test_a_partial_suite_gives_a_partial_table(suite: Path, tmp_path: Path) -> N
     grasping.main(["--quick", "--report-only", "--no-progress", "--out", str(tmp_path)])
     rows = [line for line in (tmp_path / "grasping.md").read_text().splitlines() if line.startswith("| ")]
     assert [row.split(" | ")[0:2] for row in rows[1:]] == [["| dgql", "demos100"], ["| qtopt", "demos100"]]
+    lines = (tmp_path / "grasping.md").read_text().splitlines()
+    (missing,) = [line for line in lines if line.startswith("Not run yet")]  # what the partial table lacks
+    assert "bc (demos100)" in missing and "awac (demos1000)" in missing and "guide (demos100)" in missing
+    assert "dgql (demos100)" not in missing and "qtopt (demos100)" not in missing
 
 
 def test_the_report_reads_the_end_of_a_curve_from_its_last_checks(suite: Path, tmp_path: Path) -> None:
