@@ -232,9 +232,9 @@ def test_a_partial_suite_gives_a_partial_table(suite: Path, tmp_path: Path) -> N
     for name in ("dgql__demos100__seed0", "qtopt__demos100__seed0"):
         (tmp_path / "jobs" / f"{name}.json").write_text((suite / "jobs" / f"{name}.json").read_text())
     grasping.main(["--quick", "--report-only", "--no-progress", "--out", str(tmp_path)])
-    rows = [line for line in (tmp_path / "grasping.md").read_text().splitlines() if line.startswith("| ")]
-    assert [row.split(" | ")[0:2] for row in rows[1:]] == [["| dgql", "demos100"], ["| qtopt", "demos100"]]
     lines = (tmp_path / "grasping.md").read_text().splitlines()
+    rows = [line for line in lines if line.startswith("| ")]
+    assert [row.split(" | ")[0:2] for row in rows[1:]] == [["| dgql", "demos100"], ["| qtopt", "demos100"]]
     (missing,) = [line for line in lines if line.startswith("Not run yet")]  # what the partial table lacks
     assert "bc (demos100)" in missing and "awac (demos1000)" in missing and "guide (demos100)" in missing
     assert "dgql (demos100)" not in missing and "qtopt (demos100)" not in missing

@@ -793,8 +793,9 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
                 f"{mean('policy_steps')} | {mean('replay_steps')} | {mean('eval_steps')} | "
                 f"{mean('offline_gradient_steps')} |"
             )
+    finished = {(r["method"], r["condition"]) for r in runs}
     missing = [f"{method} ({condition})" for condition, block in SUITE if condition in preset.conditions
-               for method in block if not any(r["method"] == method and r["condition"] == condition for r in runs)]
+               for method in block if (method, condition) not in finished]  # fmt: skip
     if missing:  # a partial suite says what it lacks instead of leaving rows out silently
         lines += ["", f"Not run yet (no job file under `jobs/`): {', '.join(missing)}."]
     (out / "grasping.md").write_text("\n".join(lines) + "\n")
