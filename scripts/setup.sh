@@ -24,6 +24,20 @@ if [ -n "$missing" ]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing >/dev/null
 fi
 
+# A first install writes ~8 GB (.venv: PyPI's torch brings its CUDA libraries, ~4 GB of them) plus
+# pip's unpacked wheels: refuse early, saying so, rather than fail half-way with "No space left".
+NEED_GB=${DGQL_SETUP_NEED_GB:-10}
+if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+  for dir in . "${TMPDIR:-/tmp}"; do
+    free_gb=$(df -Pk "$dir" | awk 'NR == 2 {print int($4 / 1048576)}')
+    if [ "$free_gb" -lt "$NEED_GB" ]; then
+      echo "setup: $free_gb GB free on the disk holding $dir; a first install needs about $NEED_GB GB" \
+        "(.venv ~8 GB + pip's temporary files). Free some space (or set DGQL_SETUP_NEED_GB to insist)." >&2
+      exit 1
+    fi
+  done
+fi
+
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[robot,dev,minari,ray]"
