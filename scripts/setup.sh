@@ -32,7 +32,7 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
     free_gb=$(df -Pk "$dir" | awk 'NR == 2 {print int($4 / 1048576)}')
     if [ "$free_gb" -lt "$NEED_GB" ]; then
       echo "setup: $free_gb GB free on the disk holding $dir; a first install needs about $NEED_GB GB" \
-        "(.venv ~8 GB + pip's temporary files). Free some space (or set DGQL_SETUP_NEED_GB to insist)." >&2
+        "(.venv ~8 GB + pip's temporary files). Free some space, or set DGQL_SETUP_NEED_GB lower to try anyway." >&2
       exit 1
     fi
   done
