@@ -95,7 +95,8 @@ def main() -> None:
     print(f"robosuite {robosuite.__version__}, mujoco {mujoco.__version__}, numpy {np.__version__}")
     print()
     print(f"reset(seed=demo.reset_seed) == stored initial state, bit for bit: {counts.bit_identical}/{n}")
-    print(f"reset(seed=demo.reset_seed) within {TOLERANCE:g} of the stored state (max abs): {counts.within_tolerance}/{n}")
+    within = f"{counts.within_tolerance}/{n}"
+    print(f"reset(seed=demo.reset_seed) within {TOLERANCE:g} of the stored state (max abs): {within}")
     print(f"largest difference from the stored state: {counts.max_difference:.3g}")
     print(f"open-loop success (demo actions stepped from the seeded reset): {counts.open_loop_successes}/{n}")
     print(f"zero-noise replay success from the restored stored state (what DGQL does): {counts.replay_successes}/{n}")
