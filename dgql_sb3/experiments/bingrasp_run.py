@@ -42,7 +42,6 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
@@ -51,6 +50,7 @@ import dgql_envs
 from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import QTOpt
 from dgql_sb3.callbacks import CurriculumCallback
+from dgql_sb3.evaluation import true_start_success
 from dgql_sb3.experiments.hyperparams import apply_overrides, model_kwargs, normalize_kwargs, read_hyperparams
 
 #: Scene seeds of the true-start evaluation: far above every shipped demo's reset seed.
@@ -120,28 +120,6 @@ def write_json_atomically(path: Path, payload: dict[str, Any]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def true_start_success(model: BaseAlgorithm, env: Any, seeds: list[int]) -> tuple[float, int]:
-    """Greedy success from the true start on the given scenes, and the env steps it took.
-
-    ``env`` is a plain Gymnasium env; when the model trained behind ``VecNormalize``, its current
-    statistics normalize the observations the model sees (they are not updated here).
-    """
-    get_vec_normalize = getattr(model, "get_vec_normalize_env", None)
-    vec_normalize = get_vec_normalize() if get_vec_normalize is not None else None
-    successes, steps = [], 0
-    for seed in seeds:
-        obs, info = env.reset(seed=seed)
-        done = False
-        while not done:
-            seen = obs if vec_normalize is None else vec_normalize.normalize_obs(obs)
-            action, _ = model.predict(seen, deterministic=True)
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            done = terminated or truncated
-        successes.append(bool(info["is_success"]))
-    return float(np.mean(successes)), steps
 
 
 def _replace_atomically(path: Path, write: Any) -> None:
