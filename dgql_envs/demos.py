@@ -17,13 +17,19 @@ array                     shape / dtype          meaning
 ``rewards``               (sum T,) float64       rewards, concatenated like ``actions``
 ``initial_states``        (N, S) float64         optional: exact simulator state at the demo's start
 ``observations``          (sum (T+1), *O)        optional: observations, initial one included
+``expert_actions``        like ``actions``       optional (format 3): the expert's own action at each
+                                                 step, where it differs from the executed one
 ========================  =====================  ==================================================
 
 Version history: 1 is the first format. 2 adds ``meta.dynamics_version``: the env's
 ``dynamics_version`` attribute when the set was recorded (``null`` for envs without one). A set
 whose dynamics version differs from the env's is refused, so a set recorded with other dynamics
 (another arm drive, an older physics model) can never replay silently somewhere else; a format-1
-file, which has none, is refused by an env that has one.
+file, which has none, is refused by an env that has one. 3 adds the optional ``expert_actions``:
+demos recorded with noise injected into the expert's execution (DART, Laskey et al. 2017) store
+what the env executed as ``actions`` (so replay, the curriculum and the RL buffers stay exact) and
+the expert's labels beside them (behaviour cloning learns those; :class:`dgql_sb3.bc.BC`). This
+reader loads formats 1 to 3.
 
 Writing is atomic (a temporary file in the same folder, fsync, then rename), so an interrupted
 save never leaves a half-written set behind. Loading validates everything it reads and raises
@@ -46,10 +52,10 @@ import numpy as np
 from gymnasium import spaces
 
 FORMAT_NAME = "dgql-demos"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 _REQUIRED_ARRAYS = ("meta", "lengths", "reset_seeds", "successes", "actions", "rewards")
-_OPTIONAL_ARRAYS = ("initial_states", "observations")
+_OPTIONAL_ARRAYS = ("initial_states", "observations", "expert_actions")
 
 
 class DemoFormatError(ValueError):
@@ -71,6 +77,8 @@ class Demo:
         reset_seed: the seed that ``env.reset(seed=...)`` needs to rebuild the demo's initial scene.
         initial_state: exact flat simulator state at the start, for envs that can restore one.
         observations: optional ``(T + 1, *obs_shape)`` observations, the initial one first.
+        expert_actions: optional labels, the shape and dtype kind of ``actions``: the expert's own
+            action at each step, where the executed ``actions`` were perturbed while recording.
     """
 
     actions: np.ndarray
@@ -79,6 +87,7 @@ class Demo:
     reset_seed: int
     initial_state: np.ndarray | None = None
     observations: np.ndarray | None = None
+    expert_actions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.actions.ndim < 1 or len(self.actions) < 1:
@@ -97,6 +106,8 @@ class Demo:
             raise DemoFormatError(
                 f"initial_state must be a flat vector, got shape {self.initial_state.shape}"
             )
+        if self.expert_actions is not None:
+            check_labels(self.expert_actions, self.actions, "a demo's expert_actions")
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -132,6 +143,9 @@ class DemoSet:
         observations = [d.observations is not None for d in self.demos]
         if any(observations) and not all(observations):
             raise DemoFormatError("either every demo in a set has observations or none has")
+        labels = [d.expert_actions is not None for d in self.demos]
+        if any(labels) and not all(labels):
+            raise DemoFormatError("either every demo in a set has expert_actions or none has")
         shapes = {d.actions.shape[1:] for d in self.demos}
         if len(shapes) != 1:
             raise DemoFormatError(f"all demos of a set need the same action shape, got {sorted(shapes)}")
@@ -155,6 +169,17 @@ class DemoSet:
     def lengths(self) -> np.ndarray:
         """Number of actions of each demo."""
         return np.array([len(d) for d in self.demos], dtype=np.int64)
+
+    @property
+    def has_expert_actions(self) -> bool:
+        """Whether the set stores the expert's labels beside the executed actions (format 3)."""
+        return self.demos[0].expert_actions is not None
+
+    def expert_actions(self) -> np.ndarray | None:
+        """All demos' labels concatenated in order (like their actions), or ``None`` without labels."""
+        if not self.has_expert_actions:
+            return None
+        return np.concatenate([d.expert_actions for d in self.demos])  # type: ignore[misc]
 
     @property
     def success_rate(self) -> float:
@@ -204,34 +229,10 @@ class DemoSet:
                         f"these demos were recorded with {key}={recorded!r} but the env has "
                         f"{key}={env_kwargs[key]!r}"
                     )
-        actions = np.concatenate([d.actions for d in self.demos])
-        if isinstance(action_space, spaces.Discrete):
-            if actions.ndim != 1 or not np.issubdtype(actions.dtype, np.integer):
-                raise DemoMismatchError(
-                    f"a Discrete action space needs integer actions of shape (T,), got dtype "
-                    f"{actions.dtype} and per-step shape {actions.shape[1:]}"
-                )
-            low, high = action_space.start, action_space.start + action_space.n - 1
-            if actions.min() < low or actions.max() > high:
-                raise DemoMismatchError(
-                    f"demo actions range over [{actions.min()}, {actions.max()}] but the action space "
-                    f"allows [{low}, {high}]"
-                )
-        elif isinstance(action_space, spaces.Box):
-            if actions.shape[1:] != action_space.shape:
-                raise DemoMismatchError(
-                    f"demo actions have per-step shape {actions.shape[1:]} but the action space has "
-                    f"shape {action_space.shape}"
-                )
-            if not np.issubdtype(actions.dtype, np.floating):
-                raise DemoMismatchError(f"a Box action space needs float actions, got dtype {actions.dtype}")
-            tolerance = 1e-6
-            if np.any(actions < action_space.low - tolerance) or np.any(actions > action_space.high + tolerance):
-                raise DemoMismatchError("some demo actions lie outside the action space bounds")
-        else:
-            raise DemoMismatchError(
-                f"demo replay supports Discrete and Box action spaces, not {type(action_space).__name__}"
-            )
+        _check_actions_fit(np.concatenate([d.actions for d in self.demos]), action_space)
+        labels = self.expert_actions()
+        if labels is not None:
+            _check_actions_fit(labels, action_space, "expert_actions")
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the set to ``path`` atomically; return the path. See :func:`save_demos`."""
@@ -241,6 +242,58 @@ class DemoSet:
     def load(cls, path: str | os.PathLike[str]) -> DemoSet:
         """Read and validate a set. See :func:`load_demos`."""
         return load_demos(path)
+
+
+def check_labels(labels: np.ndarray, actions: np.ndarray, name: str) -> None:
+    """Raise :class:`DemoFormatError` unless ``labels`` can stand in for ``actions``.
+
+    They need the same shape (one label per step, the action's own shape), a dtype of the same
+    kind (floating for float actions, integer for integer ones) and finite values.
+    """
+    if not isinstance(labels, np.ndarray):
+        raise DemoFormatError(f"{name} must be a numpy array, got {type(labels).__name__}")
+    if labels.shape != actions.shape:
+        raise DemoFormatError(
+            f"{name} must have the shape of the actions, {actions.shape} (one label per step), got {labels.shape}"
+        )
+    same_kind = (np.issubdtype(actions.dtype, np.floating) and np.issubdtype(labels.dtype, np.floating)) or (
+        np.issubdtype(actions.dtype, np.integer) and np.issubdtype(labels.dtype, np.integer)
+    )
+    if not same_kind:
+        raise DemoFormatError(f"{name} has dtype {labels.dtype} but the actions have dtype {actions.dtype}: "
+                              "labels need the actions' kind (float or integer)")  # fmt: skip
+    if np.issubdtype(labels.dtype, np.floating) and not np.all(np.isfinite(labels)):
+        raise DemoFormatError(f"{name} contains NaN or infinite values")
+
+
+def _check_actions_fit(actions: np.ndarray, action_space: spaces.Space, name: str = "actions") -> None:
+    """Raise :class:`DemoMismatchError` unless every row of ``actions`` is a member of ``action_space``."""
+    what = "demo actions" if name == "actions" else f"demo {name}"
+    if isinstance(action_space, spaces.Discrete):
+        if actions.ndim != 1 or not np.issubdtype(actions.dtype, np.integer):
+            raise DemoMismatchError(
+                f"a Discrete action space needs integer {name} of shape (T,), got dtype "
+                f"{actions.dtype} and per-step shape {actions.shape[1:]}"
+            )
+        low, high = action_space.start, action_space.start + action_space.n - 1
+        if actions.min() < low or actions.max() > high:
+            raise DemoMismatchError(
+                f"{what} range over [{actions.min()}, {actions.max()}] but the action space allows [{low}, {high}]"
+            )
+    elif isinstance(action_space, spaces.Box):
+        if actions.shape[1:] != action_space.shape:
+            raise DemoMismatchError(
+                f"{what} have per-step shape {actions.shape[1:]} but the action space has shape {action_space.shape}"
+            )
+        if not np.issubdtype(actions.dtype, np.floating):
+            raise DemoMismatchError(f"a Box action space needs float {name}, got dtype {actions.dtype}")
+        tolerance = 1e-6
+        if np.any(actions < action_space.low - tolerance) or np.any(actions > action_space.high + tolerance):
+            raise DemoMismatchError(f"some {what} lie outside the action space bounds")
+    else:
+        raise DemoMismatchError(
+            f"demo replay supports Discrete and Box action spaces, not {type(action_space).__name__}"
+        )
 
 
 def _jsonable(value: Any) -> Any:
@@ -281,6 +334,9 @@ def save_demos(demo_set: DemoSet, path: str | os.PathLike[str]) -> Path:
         arrays["initial_states"] = np.stack([np.asarray(d.initial_state, np.float64) for d in demo_set])
     if demo_set[0].observations is not None:
         arrays["observations"] = np.concatenate([d.observations for d in demo_set])  # type: ignore[misc]
+    labels = demo_set.expert_actions()
+    if labels is not None:
+        arrays["expert_actions"] = labels
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -380,6 +436,10 @@ def _from_arrays(arrays: dict[str, np.ndarray], where: str) -> DemoSet:
     for name in ("rewards", "actions", "initial_states"):
         if name in arrays and np.issubdtype(arrays[name].dtype, np.floating) and not np.all(np.isfinite(arrays[name])):
             raise DemoFormatError(f"{where}: {name!r} contains NaN or infinite values")
+    if "expert_actions" in arrays:
+        if version < 3:
+            raise DemoFormatError(f"{where}: 'expert_actions' needs format_version 3, the file says {version}")
+        check_labels(arrays["expert_actions"], arrays["actions"], f"{where}: 'expert_actions'")
     ends = np.cumsum(lengths)
     starts = ends - lengths
     demos = []
@@ -396,6 +456,7 @@ def _from_arrays(arrays: dict[str, np.ndarray], where: str) -> DemoSet:
                 reset_seed=int(arrays["reset_seeds"][i]),
                 initial_state=arrays["initial_states"][i] if "initial_states" in arrays else None,
                 observations=observations,
+                expert_actions=arrays["expert_actions"][s:e] if "expert_actions" in arrays else None,
             )
         )
     return DemoSet(

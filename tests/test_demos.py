@@ -229,3 +229,78 @@ def test_dynamics_version_round_trips_and_format_1_files_still_load(tmp_path):
     rewrite_meta(format_version=2, dynamics_version=7)
     with pytest.raises(DemoFormatError, match="dynamics_version must be a string"):
         load_demos(path)
+
+
+# -- format 3: the expert's labels beside the executed actions (DART) --------------------------------------
+def _labelled(length=3, labels=None):
+    actions = np.arange(length) % 4
+    return Demo(
+        actions=actions.astype(np.int64), rewards=np.zeros(length), success=True, reset_seed=7,
+        initial_state=np.array([1.0]),
+        expert_actions=np.asarray((actions + 1) % 4 if labels is None else labels),
+    )  # fmt: skip
+
+
+def test_expert_actions_round_trip_in_format_3(tmp_path):
+    original = _set(_labelled(3), _labelled(5))
+    path = original.save(tmp_path / "set.npz")
+    with np.load(path) as data:
+        assert json.loads(str(data["meta"]))["format_version"] == 3
+        assert data["expert_actions"].shape == (8,)
+    loaded = load_demos(path)
+    assert loaded.has_expert_actions
+    for a, b in zip(original, loaded, strict=True):
+        np.testing.assert_array_equal(a.expert_actions, b.expert_actions)
+        np.testing.assert_array_equal(a.actions, b.actions)  # the executed ones are kept apart
+    np.testing.assert_array_equal(loaded.expert_actions(), np.concatenate([d.expert_actions for d in original]))
+    loaded.check_compatible("DGQL/LineGrid-v0", gym.spaces.Discrete(4))
+    assert not _set().has_expert_actions and _set().expert_actions() is None
+
+
+def test_shipped_sets_of_formats_1_and_2_still_load_without_labels():
+    for name in ("linegrid.npz", "mazegrid.npz", "roomsgrid.npz", "bingrasp_100.npz", "bingrasp_200.npz"):
+        with np.load(dgql_envs.shipped_demos(name)) as data:
+            assert json.loads(str(data["meta"]))["format_version"] in (1, 2)
+        demos = load_demos(dgql_envs.shipped_demos(name))
+        assert not demos.has_expert_actions and all(d.expert_actions is None for d in demos)
+
+
+@pytest.mark.parametrize(
+    ("labels", "message"),
+    [
+        (np.zeros(2, dtype=np.int64), r"a demo's expert_actions must have the shape of the actions, \(3,\)"),
+        (np.zeros((3, 1), dtype=np.int64), r"must have the shape of the actions, \(3,\).*got \(3, 1\)"),
+        (np.zeros(3, dtype=np.float32), "a demo's expert_actions has dtype float32 but the actions have dtype int64"),
+    ],
+)
+def test_labels_of_the_wrong_length_shape_or_dtype_are_named(labels, message):
+    with pytest.raises(DemoFormatError, match=message):
+        _labelled(3, labels=labels)
+
+
+def test_bad_labels_on_disk_are_named(tmp_path):
+    path = _set(_labelled(3)).save(tmp_path / "set.npz")
+    _rewrite(path, expert_actions=np.zeros(4, dtype=np.int64))
+    with pytest.raises(DemoFormatError, match=r"'expert_actions' must have the shape of the actions, \(3,\)"):
+        load_demos(path)
+    _rewrite(path, expert_actions=np.zeros(3, dtype=np.float64))
+    with pytest.raises(DemoFormatError, match="'expert_actions' has dtype float64"):
+        load_demos(path)
+    box = _set(Demo(np.zeros((2, 2)), np.zeros(2), True, 0, expert_actions=np.zeros((2, 2))), env_id="X-v0")
+    path = box.save(tmp_path / "box.npz")
+    _rewrite(path, expert_actions=np.array([[0.0, np.nan], [0.0, 0.0]]))
+    with pytest.raises(DemoFormatError, match="'expert_actions' contains NaN"):
+        load_demos(path)
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+    meta["format_version"] = 2
+    _rewrite(path, meta=np.array(json.dumps(meta)), expert_actions=np.zeros((2, 2)))
+    with pytest.raises(DemoFormatError, match="'expert_actions' needs format_version 3"):
+        load_demos(path)
+
+
+def test_labels_in_some_demos_only_or_out_of_bounds_are_rejected():
+    with pytest.raises(DemoFormatError, match="every demo in a set has expert_actions or none"):
+        _set(_labelled(3), _demo(3))
+    with pytest.raises(DemoMismatchError, match=r"demo expert_actions range over \[1, 9\]"):
+        _set(_labelled(3, labels=[1, 9, 2])).check_compatible(None, gym.spaces.Discrete(4))
