@@ -3,6 +3,13 @@
 ``gridworld`` writes one shortest-path demo per gridworld id (the paper uses a single demo).
 ``bingrasp --episodes N [--seed S] [--out FILE]`` records N successful scripted-expert demos of
 ``DGQL/BinGrasp-v0`` with a progress bar (about 15 demos/s on one core).
+``--execution-noise SIGMA`` records them DART-style: the env executes the expert's action plus
+Gaussian noise of std SIGMA (action units) on ``dx, dy, dz, dyaw`` (``--noise-probability``: on
+that share of steps; ``--grip-flip``: the chance per step of a flipped gripper command), and the set
+stores the expert's own actions as labels (``expert_actions``, demo format 3) beside the executed
+ones. ``--chunk-size N`` makes the recording resumable: every N demos go to ``FILE.chunks/`` as
+they are done, the same command run again after an interruption continues after the last chunk,
+and the folder is removed once ``FILE`` is written.
 
 ``to-minari SET DATASET_ID [--env-id ID]`` writes a demo set as a local Minari dataset and
 ``from-minari DATASET_ID --out FILE`` reads one back (the ``minari`` extra; see
@@ -17,7 +24,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -27,6 +34,9 @@ from dgql_envs.demos import Demo, DemoSet, save_demos
 from dgql_envs.gridworld.base import GridWorldEnv
 from dgql_envs.shipped import default_demo_output_dir
 from dgql_envs.wrappers import effective_kwargs
+
+if TYPE_CHECKING:
+    from dgql_envs.bingrasp.expert import ExecutionNoise
 
 
 def gridworld_demo_set(env_id: str, seed: int = 0, env_kwargs: Mapping[str, Any] | None = None) -> DemoSet:
@@ -83,6 +93,28 @@ def _demo_folder(text: str) -> Path:
     return path
 
 
+def _execution_noise(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ExecutionNoise | None:
+    """The ``--execution-noise`` options as an :class:`ExecutionNoise` (``None``: noiseless); bad values exit."""
+    from dgql_envs.bingrasp.expert import ExecutionNoise  # imports robosuite
+
+    try:
+        noise = ExecutionNoise(args.execution_noise, probability=args.noise_probability,
+                               grip_flip=args.grip_flip, seed=args.noise_seed)  # fmt: skip
+    except ValueError as error:
+        parser.error(str(error))
+    return noise if noise.active else None
+
+
+def _remove_chunks(folder: Path) -> None:
+    """Delete a finished recording's chunk files and their folder (nothing else is touched)."""
+    for chunk in folder.glob("chunk_*.npz"):
+        chunk.unlink()
+    try:
+        folder.rmdir()
+    except OSError:  # something else lives there: leave it
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Parse ``argv`` (checking ``--out`` before any demo is recorded) and write the demo sets."""
     default_dir = default_demo_output_dir()
@@ -103,6 +135,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     grasp.add_argument(
         "--arm-drive", choices=("weld", "robosuite_osc"), default="weld",
         help="the env's arm drive the demos are recorded (and must be replayed) with",
+    )  # fmt: skip
+    grasp.add_argument(
+        "--execution-noise", type=float, default=0.0, metavar="SIGMA",
+        help="std (action units) of the Gaussian noise added to the executed dx, dy, dz, dyaw (DART); "
+        "the expert's own actions are stored as labels (default 0: noiseless, no labels)",
+    )  # fmt: skip
+    grasp.add_argument("--noise-probability", type=float, default=1.0, help="share of steps perturbed (default 1)")
+    grasp.add_argument("--grip-flip", type=float, default=0.0, help="chance per step of a flipped gripper command")
+    grasp.add_argument("--noise-seed", type=int, default=0, help="seed of the execution noise (with each scene's)")
+    grasp.add_argument(
+        "--chunk-size", type=int, default=0,
+        help="save every N demos to FILE.chunks/ and resume from there when run again (default 0: in memory)",
     )  # fmt: skip
     to_minari = sub.add_parser("to-minari", help="write a demo set as a local Minari dataset (minari extra)")
     to_minari.add_argument("demos", help="demo set file (a relative demos/NAME may name a shipped set)")
@@ -131,11 +175,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.kind == "bingrasp":
         if args.episodes < 1:
             parser.error(f"--episodes must be >= 1, got {args.episodes}")
+        if args.chunk_size < 0:
+            parser.error(f"--chunk-size must be >= 0, got {args.chunk_size}")
+        noise = _execution_noise(parser, args)
         from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
-        out = args.out or default_dir / f"bingrasp_{args.episodes}.npz"
-        demo_set = record_demo_set(args.episodes, seed=args.seed, arm_drive=args.arm_drive)
+        suffix = "" if noise is None else f"_dart{args.execution_noise:g}"
+        out = args.out or default_dir / f"bingrasp_{args.episodes}{suffix}.npz"
+        chunks = out.with_name(out.name + ".chunks") if args.chunk_size > 0 else None
+        demo_set = record_demo_set(args.episodes, seed=args.seed, arm_drive=args.arm_drive, noise=noise,
+                                   chunk_dir=chunks, chunk_size=max(args.chunk_size, 1))  # fmt: skip
         path = save_demos(demo_set, out)
+        if chunks is not None:
+            _remove_chunks(chunks)
         tried = demo_set.extras["scenes_tried"]
         print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {path} ({tried} scenes tried)")
     if args.kind == "gridworld":

@@ -58,3 +58,72 @@ def test_help_describes_the_default_output_folder(capsys):
         main(["gridworld", "--help"])
     assert exit_info.value.code == 0
     assert "folder to write into (default" in capsys.readouterr().out
+
+
+# -- DART: demos recorded with execution noise -------------------------------------------------------------
+@pytest.mark.robot
+def test_noisy_demos_store_labels_replay_exactly_and_resume_from_chunks(tmp_path):
+    import numpy as np
+
+    from dgql_envs.bingrasp.env import BinGraspEnv
+    from dgql_envs.bingrasp.expert import ExecutionNoise, record_demo_set
+    from dgql_sb3.buffers import demo_transitions
+
+    out = tmp_path / "noisy.npz"
+    main(["bingrasp", "--episodes", "3", "--seed", "40", "--execution-noise", "0.3", "--chunk-size", "2",
+          "--out", str(out)])  # fmt: skip
+    demo_set = load_demos(out)
+    assert not (tmp_path / "noisy.npz.chunks").exists(), "the chunks are removed once the set is written"
+    assert demo_set.has_expert_actions and demo_set.extras["execution_noise_std"] == "0.3"
+    assert int(demo_set.extras["scenes_tried"]) == demo_set[-1].reset_seed + 1 - 40
+    executed, labels = np.concatenate([d.actions for d in demo_set]), demo_set.expert_actions()
+    motion = np.abs(executed[:, :4] - labels[:, :4])
+    assert motion.mean() > 0.1 and motion.max() <= 2.0  # perturbed motion, within the bounds
+    np.testing.assert_array_equal(executed[:, 4:], labels[:, 4:])  # grip and terminate as the expert's
+    # Zero-noise replay of the executed actions reproduces every recorded reward and success exactly.
+    env = BinGraspEnv(observation="state")
+    for demo in demo_set:
+        env.reset(seed=demo.reset_seed)
+        env.restore_state(demo.initial_state)
+        rewards = [env.step(action)[1] for action in demo.actions]
+        assert rewards == demo.rewards.tolist() and rewards[-1] == 1.0 and demo.success
+    env.close()
+    assert len(demo_transitions(demo_set, "DGQL/BinGraspState-v0")) == len(executed)  # checks the same, in the buffers
+    # Resumable: an interrupted recording (2 chunks of 1 demo) continues to the same set.
+    noise = ExecutionNoise(0.3)
+    record_demo_set(2, seed=40, progress=False, noise=noise, chunk_dir=tmp_path / "chunks", chunk_size=1)
+    assert sorted(p.name for p in (tmp_path / "chunks").iterdir()) == ["chunk_00000.npz", "chunk_00001.npz"]
+    resumed = record_demo_set(3, seed=40, progress=False, noise=noise, chunk_dir=tmp_path / "chunks", chunk_size=1)
+    assert [d.reset_seed for d in resumed] == [d.reset_seed for d in demo_set]
+    for a, b in zip(resumed, demo_set, strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.expert_actions, b.expert_actions)
+    assert resumed.extras["scenes_tried"] == demo_set.extras["scenes_tried"]
+    with pytest.raises(ValueError, match="belongs to another recording"):
+        record_demo_set(3, seed=40, progress=False, noise=ExecutionNoise(0.1), chunk_dir=tmp_path / "chunks")
+
+
+@pytest.mark.robot
+def test_execution_noise_is_reproducible_per_scene_and_bad_noise_is_refused(capsys):
+    import numpy as np
+
+    from dgql_envs.bingrasp.env import BinGraspEnv
+    from dgql_envs.bingrasp.expert import ExecutionNoise, record_expert_episode
+
+    env = BinGraspEnv(observation="state")
+    noise = ExecutionNoise(0.2, probability=0.5)
+    first, again = record_expert_episode(env, 7, noise), record_expert_episode(env, 7, noise)
+    np.testing.assert_array_equal(first.actions, again.actions)
+    perturbed = np.any(first.actions[:, :4] != first.expert_actions[:, :4], axis=1)
+    assert 0.2 < perturbed.mean() < 0.8  # about half of the steps
+    noiseless = record_expert_episode(env, 7)
+    np.testing.assert_array_equal(noiseless.actions, noiseless.expert_actions)
+    flips = record_expert_episode(env, 7, ExecutionNoise(0.0, grip_flip=0.3))
+    assert np.any(flips.actions[:, 4] != flips.expert_actions[:, 4])
+    env.close()
+    for bad in (dict(std=-0.1), dict(std=0.1, probability=1.5), dict(std=0.1, dims=(5,))):
+        with pytest.raises(ValueError, match="execution noise"):
+            ExecutionNoise(**bad)
+    with pytest.raises(SystemExit):
+        main(["bingrasp", "--episodes", "1", "--execution-noise", "-1", "--out", "x.npz"])
+    assert "execution noise std must be a finite number >= 0" in capsys.readouterr().err
