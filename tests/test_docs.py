@@ -1,16 +1,16 @@
 """The docs a user reads: a short README, short paragraphs, links that resolve, commands that exist.
 
-Cheap checks, no robosuite: the pages are read as text, the modules they name are looked up with
-``importlib.util.find_spec`` (in one subprocess, so nothing they import leaks into this one), and a
-few entry points run ``--help``.
+Cheap checks, no robosuite: the pages are read as text, the modules they name are looked up by
+importlib's path finder without importing them, and the demo maker runs ``--help``.
 """
 
 from __future__ import annotations
 
-import json
+import importlib.util
 import re
 import subprocess
 import sys
+from importlib.machinery import ModuleSpec, PathFinder
 from pathlib import Path
 
 import pytest
@@ -144,32 +144,30 @@ def test_the_docs_name_the_main_entry_points():
         assert module in named, f"no page names python -m {module}"
 
 
+def _module_spec(name: str) -> ModuleSpec | None:
+    """The spec ``python -m name`` would run, found without importing the packages above it.
+
+    ``importlib.util.find_spec("a.b.c")`` imports ``a`` and ``a.b`` (torch, for ``dgql_sb3``); the path
+    finder walks the same search path part by part instead. A package runs its ``__main__``.
+    """
+    parts = name.split(".")
+    spec = importlib.util.find_spec(parts[0]) if parts[0] not in ("dgql_envs", "dgql_sb3") else None
+    if spec is None:
+        spec = PathFinder.find_spec(parts[0], [str(ROOT), *sys.path])
+    for part in parts[1:]:
+        if spec is None or spec.submodule_search_locations is None:
+            return None
+        spec = PathFinder.find_spec(part, list(spec.submodule_search_locations))
+    if spec is not None and spec.submodule_search_locations is not None:
+        return PathFinder.find_spec("__main__", list(spec.submodule_search_locations))
+    return spec
+
+
 def test_every_module_the_docs_run_exists():
-    """Every ``python -m MODULE`` in a page's code (blocks and inline) names a module of this checkout."""
+    """Every ``python -m MODULE`` in a page's code (blocks and inline) names a runnable module."""
     named = _named_modules()
-    probe = (
-        "import importlib.util, json, sys\n"
-        "missing = []\n"
-        "for name in json.loads(sys.argv[1]):\n"
-        "    try:\n"
-        "        spec = importlib.util.find_spec(name)\n"
-        "    except (ImportError, ValueError):\n"
-        "        spec = None\n"
-        "    if spec is None:\n"
-        "        missing.append(name)\n"
-        "print(json.dumps(missing))\n"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", probe, json.dumps(sorted(named))],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
-    missing = json.loads(done.stdout.strip().splitlines()[-1])
-    where = {module: sorted(named[module]) for module in missing}
-    assert not missing, f"python -m of modules that do not exist: {where}"
+    missing = {module: sorted(pages) for module, pages in named.items() if _module_spec(module) is None}
+    assert not missing, f"python -m of modules that do not exist (module: pages): {missing}"
 
 
 def test_every_script_the_docs_run_exists():
@@ -202,10 +200,10 @@ def test_every_console_script_the_docs_run_is_declared():
         assert re.search(rf"^def {function}\(", source.read_text(encoding="utf-8"), re.M), f"{target}: no {function}()"
 
 
-@pytest.mark.parametrize("module", ["dgql_envs.make_demos", "dgql_sb3.experiments.value_propagation", "dgql_sb3.zoo"])
-def test_entry_points_the_readme_names_answer_help(module):
+def test_the_demo_maker_the_readme_names_answers_help():
+    """One cheap entry point run for real (the zoo's and the study's --help are in test_zoo.py, test_study.py)."""
     done = subprocess.run(
-        [sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "dgql_envs.make_demos", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "usage" in done.stdout.lower()
