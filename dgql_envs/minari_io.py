@@ -8,8 +8,10 @@ has them and the export env is the set's, else re-rendered by a zero-noise repla
 env), actions, rewards, terminations and truncations (a demo that ends without the env ending the
 episode ends in a truncation). The replay must reproduce the recorded rewards and success, or the
 export stops with :class:`~dgql_envs.demos.DemoMismatchError`. Per-episode metadata holds the
-reset seed (Minari's ``seed``), the exact initial simulator state (``initial_state``) and the
-success flag, so that :func:`import_minari` rebuilds a set that replays exactly. The dataset's env
+reset seed (Minari's ``seed``), the exact initial simulator state (``initial_state``), the
+success flag and, for a set recorded with execution noise, the expert's labels (``expert_actions``,
+beside the executed ``actions``), so that :func:`import_minari` rebuilds a set that replays exactly
+and keeps what behaviour cloning learns from. The dataset's env
 spec is the export env's id (no curriculum), so ``dataset.recover_environment()`` builds it.
 
 **Images are stored lossless.** Minari 0.5 JPEG-encodes every ``uint8`` array shaped like an image
@@ -178,6 +180,8 @@ def export_minari(
             episode: dict[str, Any] = {"success": bool(demo.success)}
             if demo.initial_state is not None:
                 episode["initial_state"] = np.asarray(demo.initial_state, dtype=np.float64)
+            if demo.expert_actions is not None:
+                episode["expert_actions"] = np.asarray(demo.expert_actions)
             metadata.append(episode)
     finally:
         env.close()
@@ -262,6 +266,7 @@ def import_minari(dataset: str | MinariDataset) -> DemoSet:
         else:
             success = bool(episode.terminations[-1])
         state = meta.get("initial_state")
+        labels = meta.get("expert_actions")
         demos.append(
             Demo(
                 actions=np.asarray(episode.actions),
@@ -270,6 +275,7 @@ def import_minari(dataset: str | MinariDataset) -> DemoSet:
                 reset_seed=int(meta["seed"]),
                 initial_state=None if state is None else np.asarray(state, dtype=np.float64),
                 observations=observations,
+                expert_actions=None if labels is None else np.asarray(labels),
             )
         )
     return DemoSet(

@@ -103,3 +103,17 @@ def test_the_demo_generator_exports_and_imports(tmp_path, capsys):
     main(["from-minari", "dgql/mazegrid/cli-v0", "--out", str(tmp_path / "back.npz")])
     assert "1 episodes, 26 steps" in capsys.readouterr().out
     _assert_same_sets(load_demos(dgql_envs.shipped_demos("mazegrid.npz")), load_demos(tmp_path / "back.npz"))
+
+
+def test_the_expert_labels_of_a_noisy_set_survive_export_and_import():
+    shipped = load_demos(dgql_envs.shipped_demos("roomsgrid.npz"))
+    labels = (shipped[0].actions + 1) % 4  # labels that differ from the executed actions
+    labelled = dataclasses.replace(shipped, demos=(dataclasses.replace(shipped[0], expert_actions=labels),))
+    export_minari(labelled, "dgql/roomsgrid/dart-v0", **ABOUT)
+    imported = import_minari("dgql/roomsgrid/dart-v0")
+    _assert_same_sets(labelled, imported)
+    assert imported.has_expert_actions
+    np.testing.assert_array_equal(imported[0].expert_actions, labels)
+    assert imported[0].expert_actions.dtype == labels.dtype
+    np.testing.assert_array_equal(imported[0].actions, shipped[0].actions)  # the executed ones still replay
+    assert not import_minari(export_minari(shipped, "dgql/roomsgrid/plain-v0", **ABOUT)).has_expert_actions
