@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 import dgql_envs
-from dgql_sb3.bc import BC
+from dgql_envs.demos import DemoFormatError
+from dgql_sb3.bc import BC, with_expert_labels
 from dgql_sb3.buffers import demo_transitions
 from tests.point_reach import ENV_ID, assert_same_predictions, bingrasp_ids, controller_demos, mean_return
 
@@ -99,3 +101,65 @@ def test_bingrasp_smoke() -> None:
         )
         model.learn(200)
         assert model.num_timesteps == 200
+
+
+# -- labels: BC learns the expert's actions where a set has them (DART) -----------------------------------
+def _maze_with_labels(label: int) -> dgql_envs.DemoSet:
+    """The shipped maze demo with every step labelled ``label`` (its executed actions unchanged)."""
+    shipped = dgql_envs.load_demos(MAZE_DEMOS)
+    demo = dataclasses.replace(shipped[0], expert_actions=np.full(len(shipped[0]), label, dtype=np.int64))
+    return dataclasses.replace(shipped, demos=(demo,))
+
+
+def test_learns_the_expert_labels_not_the_executed_actions() -> None:
+    demos = _maze_with_labels(2)
+    executed = demo_transitions(demos)
+    assert set(executed.actions.tolist()) != {2}  # the replay follows the executed path
+    model = BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=demos, seed=0, policy_kwargs=dict(net_arch=[32]))
+    model.pretrain(200)
+    predicted, _ = model.predict(executed.observations, deterministic=True)
+    assert predicted.tolist() == [2] * len(executed)
+    cloned = BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=demos, seed=0, labels="executed",
+                policy_kwargs=dict(net_arch=[32])).pretrain(300)  # fmt: skip
+    np.testing.assert_array_equal(cloned.predict(executed.observations, deterministic=True)[0], executed.actions)
+
+
+def test_a_set_without_labels_falls_back_to_its_actions_and_says_so_once() -> None:
+    with pytest.warns(UserWarning, match="has no expert_actions; learning its executed actions") as record:
+        model = BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, seed=0,
+                   policy_kwargs=dict(net_arch=[8]))  # fmt: skip
+        model.pretrain(5)
+        model.pretrain(5)
+        model.learn(20)
+    assert len([w for w in record if "expert_actions" in str(w.message)]) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # labels="executed" asks for the actions: nothing to say
+        BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, labels="executed").pretrain(5)
+    with pytest.raises(ValueError, match="labels must be 'expert' or 'executed'"):
+        BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, labels="noisy")  # type: ignore[arg-type]
+
+
+def test_labels_that_do_not_fit_the_transitions_are_named() -> None:
+    other = demo_transitions("demos/linegrid.npz")
+    with pytest.raises(DemoFormatError, match=r"expert_actions of the 'DGQL/MazeGrid-v0' demo set must have the shape"):
+        with_expert_labels(other, _maze_with_labels(1))
+    with pytest.raises(DemoFormatError, match="has no expert_actions"):
+        with_expert_labels(other, dgql_envs.load_demos(MAZE_DEMOS))
+
+
+def test_sign_dims_are_classified_and_predicted_at_the_bounds(tmp_path: Path) -> None:
+    demos = controller_demos(gain=4.0, num_demos=20)
+    model = BC("MlpPolicy", gym.make(ENV_ID), demos=demos, seed=0,
+               policy_kwargs=dict(net_arch=[32, 32], sign_dims=[0]))  # fmt: skip
+    model.pretrain(1000)
+    transitions = demo_transitions(demos)
+    predicted, _ = model.predict(transitions.observations, deterministic=True)
+    assert set(np.unique(predicted).tolist()) == {-1.0, 1.0}
+    moving = np.abs(transitions.actions[:, 0]) > 0.05
+    assert np.mean(np.sign(predicted[moving, 0]) == np.sign(transitions.actions[moving, 0])) > 0.95
+    model.save(tmp_path / "bc")
+    loaded = BC.load(tmp_path / "bc")
+    assert loaded.policy.sign_dims == [0]
+    assert_same_predictions(model, loaded, transitions.observations)
+    with pytest.raises(ValueError, match="sign_dims must be dimensions of a Box action space"):
+        BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, policy_kwargs=dict(sign_dims=[0]))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, TypeVar
+import dataclasses
+import warnings
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
@@ -12,11 +14,32 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
+from dgql_envs.demos import DemoFormatError, DemoSet, check_labels, load_demos
+from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.bc.policies import BCPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
 from dgql_sb3.buffers import DemoLearnerMixin, DemoTransitions, add_transitions, demo_transitions
 
 SelfBC = TypeVar("SelfBC", bound="BC")
+
+#: What BC learns to output: the expert's labels where a set has them, or the executed actions.
+Labels = Literal["expert", "executed"]
+
+
+def with_expert_labels(transitions: DemoTransitions, demo_set: DemoSet) -> DemoTransitions:
+    """``transitions`` (of ``demo_set``, in order) with the set's ``expert_actions`` as their actions.
+
+    The observations stay those the executed actions led to: DART's pairs of (state the noisy
+    execution visited, action the expert chose there).
+
+    Raises:
+        DemoFormatError: the labels do not fit the transitions (shape, dtype or count), naming them.
+    """
+    labels = demo_set.expert_actions()
+    if labels is None:
+        raise DemoFormatError("the demo set has no expert_actions to label its transitions with")
+    check_labels(labels, transitions.actions, f"expert_actions of the {demo_set.env_id!r} demo set")
+    return dataclasses.replace(transitions, actions=labels.astype(transitions.actions.dtype, copy=False))
 
 
 class BC(DemoLearnerMixin, OffPolicyAlgorithm):
@@ -29,6 +52,16 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
     followed by ``gradient_steps`` supervised updates. :meth:`pretrain` trains without the env.
     The trained model is a guide policy for :class:`dgql_envs.guide.GuidePolicyCurriculum`.
 
+    **Labels.** A demo set recorded with execution noise (DART, Laskey et al. 2017; demo format 3,
+    ``dgql-make-demos bingrasp --execution-noise``) stores what the env executed as ``actions`` and
+    the expert's own actions as ``expert_actions``. With ``labels="expert"`` (the default) BC learns
+    the expert's actions at the states the noisy execution visited, which is what DART asks of the
+    learner; a set without them (a noiseless expert's: the two are the same) is learnt from its
+    ``actions``, and BC says so once with a ``UserWarning``. ``labels="executed"`` learns the
+    executed actions. Demos given as :class:`~dgql_sb3.buffers.DemoTransitions` are learnt as they
+    are (label them with :func:`with_expert_labels`). For actions read by sign (BinGrasp's grip and
+    terminate) the policy can classify instead of regress: ``policy_kwargs=dict(sign_dims=[4, 5])``.
+
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a :class:`BCPolicy` subclass.
         env: the env (or its id), used for the spaces and for monitoring rollouts.
@@ -40,6 +73,8 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         gradient_steps: supervised updates per ``train_freq``.
         demo_env_id: env to replay the demos in (``None``: the demo set's id).
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        labels: ``"expert"``: learn the set's ``expert_actions`` where it has them, else its actions
+            (with a warning); ``"executed"``: learn the executed actions.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ...).
@@ -67,6 +102,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         gradient_steps: int = 1,
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
+        labels: Labels = "expert",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -94,7 +130,10 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Discrete, spaces.Box),
             support_multi_env=True,
         )
+        if labels not in ("expert", "executed"):
+            raise ValueError(f"labels must be 'expert' or 'executed', got {labels!r}")
         self.demos = demos
+        self.labels = labels
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         if _init_setup_model:
@@ -109,16 +148,31 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
             return
         if self.demos is None:
             raise ValueError("BC needs demos=... (a demo set or the path of one) to learn from")
-        transitions = (
-            self.demos if isinstance(self.demos, DemoTransitions)
-            else demo_transitions(self.demos, self.demo_env_id, self.demo_env_kwargs)
-        )  # fmt: skip
+        transitions = self.demos if isinstance(self.demos, DemoTransitions) else self._labelled_transitions()
         self._count_in_normalizer(transitions)
         self.replay_buffer = ReplayBuffer(
             len(transitions) + 1, self.observation_space, self.action_space, device=self.device, n_envs=1
         )
         self.num_demo_transitions = add_transitions(self.replay_buffer, transitions)
         self._demos_added = True
+
+    def _labelled_transitions(self) -> DemoTransitions:
+        """The demos replayed through their env, with the labels :attr:`labels` asks for."""
+        assert self.demos is not None and not isinstance(self.demos, DemoTransitions)
+        demo_set = load_demos(resolve_demo_path(self.demos))
+        transitions = demo_transitions(demo_set, self.demo_env_id, self.demo_env_kwargs)
+        if self.labels == "executed":
+            return transitions
+        if not demo_set.has_expert_actions:
+            warnings.warn(
+                f"BC(labels='expert'): the {demo_set.env_id!r} demo set ({len(demo_set)} demos) has no "
+                "expert_actions; learning its executed actions instead (record labels with "
+                "`dgql-make-demos bingrasp --execution-noise SIGMA`, or pass labels='executed')",
+                UserWarning,
+                stacklevel=4,
+            )
+            return transitions
+        return with_expert_labels(transitions, demo_set)
 
     def _store_transition(
         self,
