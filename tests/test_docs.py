@@ -207,3 +207,11 @@ def test_the_demo_maker_the_readme_names_answers_help():
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "usage" in done.stdout.lower()
+
+
+def test_the_index_lists_every_page():
+    index = ROOT / "docs" / "index.md"
+    linked = {(index.parent / target.partition("#")[0]).resolve() for target in _LINK.findall(index.read_text())}
+    pages = {page.resolve() for page in PAGES if page.parent != ROOT and page != index}
+    unlisted = sorted(str(page.relative_to(ROOT)) for page in pages - linked)
+    assert not unlisted, f"pages that docs/index.md does not link: {unlisted}"
