@@ -48,6 +48,12 @@ are counted in ``total_restored_starts``. A stage change empties the pool. It ne
 Info keys added to ``reset()``'s info: ``curriculum_stage`` (int), ``demo_index`` (int),
 ``replay_steps`` (int, this reset, failed attempts included), ``replay_attempts`` (int),
 ``replay_fallback`` (bool), ``restored_start`` (bool, the start came from the pool).
+
+**Per-demo stages** (opt-in, RFCL-style; set by :class:`~dgql_sb3.CurriculumCallback` with
+``per_demo=True`` through :meth:`DemoReplayCurriculum.set_demo_stages`, see :mod:`dgql_envs.per_demo`):
+every demo has its own stage and demos are drawn by weights; ``reset()``'s ``curriculum_stage`` is the
+drawn demo's stage, and ``reset()`` and every ``step()`` add ``demo_stage`` (int, the stage the
+episode started at, 0 after a fallback) and ``step()`` adds ``demo_index``.
 """
 
 from __future__ import annotations
@@ -66,6 +72,7 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 
 from dgql_envs.demos import DemoSet, load_demos
+from dgql_envs.per_demo import is_probability_vector
 from dgql_envs.replay import (
     default_num_stages,
     finite_number,
@@ -264,8 +271,8 @@ class CurriculumStages(gym.Wrapper[Any, Any, Any, Any]):
             replay_steps=replay_steps,
             replay_attempts=attempt,
             replay_fallback=ended,
-            **self._episode_info(steps, target),
         )
+        info.update(self._episode_info(steps, target))  # a subclass may override a key (per-demo stages)
         return obs, info
 
     def _go_to_start(self, seed: int, state: np.ndarray | None, options: dict[str, Any] | None) -> Observed:
@@ -391,6 +398,10 @@ class DemoReplayCurriculum(CurriculumStages):
             self.start_pool = StartPool(settings.start_pool_size, settings.fresh_replay_share)
         self.total_restored_starts = 0
         self._demo_index = 0
+        # Per-demo stages (off: None): one stage per demo and the probabilities of drawing each demo.
+        self._demo_stages: np.ndarray | None = None
+        self._demo_weights: np.ndarray | None = None
+        self._episode_stage = self._stage  # the stage this episode started at (0 after a fallback)
 
     def set_curriculum_stage(self, stage: int) -> None:
         """Set the stage used from the next reset on (a new stage empties the start pool)."""
@@ -399,10 +410,60 @@ class DemoReplayCurriculum(CurriculumStages):
             self.start_pool.clear()
         self._stage = stage
 
+    @property
+    def demo_lengths(self) -> list[int]:
+        """The number of actions of every demo, in the demo set's order."""
+        return [int(n) for n in self.demos.lengths]
+
+    @property
+    def demo_stages(self) -> list[int] | None:
+        """The per-demo stages in use, or ``None`` (one global stage, the paper's curriculum)."""
+        return None if self._demo_stages is None else self._demo_stages.tolist()
+
+    def set_demo_stages(self, stages: Sequence[int] | None, weights: Sequence[float] | None = None) -> None:
+        """Use per-demo stages from the next reset on (see :mod:`dgql_envs.per_demo`); ``None`` turns them off.
+
+        While they are on, a reset draws demo ``i`` with probability ``weights[i]`` (uniform when
+        ``None``) and replays it for ``replay_length(T_i, stages[i], K)`` actions; ``reset()``'s
+        ``curriculum_stage`` is that demo's stage, and every step's info carries ``demo_index`` and
+        ``demo_stage`` (the stage the episode started at, 0 after a replay fallback), so that whoever
+        decides the stages (:class:`~dgql_sb3.CurriculumCallback` with ``per_demo=True``) can tell at
+        an episode's end where it started. The global stage is kept and used again once they are off.
+
+        Raises:
+            ValueError: a stage out of ``[0, K - 1]``, not one stage (or weight) per demo, weights that
+                are not >= 0 with a positive sum, or a wrapper with start reuse (``start_pool_size > 0``).
+        """
+        if stages is None:
+            self._demo_stages = self._demo_weights = None
+            return
+        if self.start_pool is not None:
+            raise ValueError(
+                "per-demo stages do not combine with start reuse (the pool holds one stage's starts): "
+                "make the env with start_pool_size=0"
+            )
+        checked = np.array([validate_stage(int(stage), self.num_stages) for stage in stages], dtype=np.int64)
+        if len(checked) != len(self.demos):
+            raise ValueError(f"set_demo_stages needs one stage per demo ({len(self.demos)}), got {len(checked)}")
+        if weights is None:
+            probabilities = np.full(len(checked), 1.0 / len(checked))
+        else:
+            if not is_probability_vector(weights, len(checked)):
+                raise ValueError(
+                    f"weights must be {len(checked)} finite numbers >= 0 with a positive sum, got {list(weights)!r}"
+                )
+            probabilities = np.asarray(weights, dtype=np.float64) / float(np.sum(weights))
+        self._demo_stages, self._demo_weights = checked, probabilities
+
     def _choose_episode(self) -> tuple[int, np.ndarray | None, int]:
-        self._demo_index = int(self._rng.integers(len(self.demos)))
+        if self._demo_stages is None:
+            self._demo_index = int(self._rng.integers(len(self.demos)))
+            self._episode_stage = self._stage
+        else:
+            self._demo_index = int(self._rng.choice(len(self.demos), p=self._demo_weights))
+            self._episode_stage = int(self._demo_stages[self._demo_index])
         demo = self.demos[self._demo_index]
-        return demo.reset_seed, demo.initial_state, replay_length(len(demo), self._stage, self.num_stages)
+        return demo.reset_seed, demo.initial_state, replay_length(len(demo), self._episode_stage, self.num_stages)
 
     def _run_prefix(self, steps: int, observed: Observed) -> tuple[bool, int, Observed]:
         ended, taken = False, 0
@@ -415,7 +476,16 @@ class DemoReplayCurriculum(CurriculumStages):
         return ended, taken, observed
 
     def _episode_info(self, steps: int, target: int) -> dict[str, Any]:
-        return {"demo_index": self._demo_index, "restored_start": False}
+        info: dict[str, Any] = {"demo_index": self._demo_index, "restored_start": False}
+        if self._demo_stages is not None:
+            info.update(curriculum_stage=int(self._demo_stages[self._demo_index]), demo_stage=self._episode_stage)
+        return info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self._demo_stages is not None:  # where the episode started, for the per-demo decision at its end
+            info = {**info, "demo_index": self._demo_index, "demo_stage": self._episode_stage}
+        return obs, reward, terminated, truncated, info
 
     def _reuse_start(self) -> tuple[Any, dict[str, Any]] | None:
         if self.start_pool is None or self.start_pool.wants_fresh_replay(self._rng):
@@ -423,6 +493,8 @@ class DemoReplayCurriculum(CurriculumStages):
         return self._restore_pooled_start()
 
     def _start_reached(self, steps: int, fallback: bool) -> None:
+        if fallback:
+            self._episode_stage = 0
         if self.start_pool is not None and not fallback and steps > 0:
             assert self._capture_state is not None
             self.start_pool.add(self._capture_state(), self._demo_index)

@@ -19,6 +19,7 @@ from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_wrapper
 
+from dgql_envs.per_demo import DEFAULT_DONE_WEIGHT, PerDemoStages, validate_per_demo_settings
 from dgql_envs.replay import finite_number, validate_stage
 
 #: Attribute under which the curriculum stage is stored on the model, so that it is saved with it.
@@ -27,6 +28,8 @@ STAGE_ATTRIBUTE = "dgql_curriculum_stage"
 WINDOW_ATTRIBUTE = "dgql_curriculum_window"
 #: Attribute under which the best success of any check so far (the relative gate's reference) is stored on the model.
 BEST_ATTRIBUTE = "dgql_curriculum_best"
+#: Attribute under which the per-demo curriculum state (``per_demo=True``) is stored on the model.
+PER_DEMO_ATTRIBUTE = "dgql_curriculum_per_demo"
 #: The ways :class:`CurriculumCallback` can measure success at a stage.
 STAGE_CHECKS = ("evaluation", "training")
 #: The rules by which :class:`CurriculumCallback` decides that a stage is passed.
@@ -121,6 +124,29 @@ class CurriculumCallback(BaseCallback):
     ``history`` keeps one :class:`CurriculumRecord` per check (in the training mode: per counted
     training episode once the window is full).
 
+    **Per-demo stages** (``per_demo=True``, RFCL-style, Tao et al. 2024; see :mod:`dgql_envs.per_demo`):
+    every demo has its own stage, starting at the envs' stage. A demo moves ``per_demo_delta``
+    stages back (on to its next distinct start) after ``per_demo_successes`` consecutive successful
+    training episodes that started at exactly its stage; resets draw demos in proportion to their
+    work left (stage / (K - 1)), a demo at stage 0 with ``per_demo_done_weight``. No evaluation
+    episode is run (``stage_check`` must be ``None`` or ``"training"``; ``threshold``, ``window``
+    and the evaluation arguments do not apply). The callback holds the one state: every env reports
+    in its step infos the demo and the stage its episode started at (``demo_index``, ``demo_stage``),
+    the callback counts each finished episode in order, and after a move pushes all stages and
+    weights to every env (``env_method("set_demo_stages", ...)``). ``stage`` is then the largest
+    per-demo stage (0 once every demo is at its start). The state is stored on the model
+    (``model.dgql_curriculum_per_demo``), so a saved model resumes with it; a model saved with a
+    global stage resumes with every demo at that stage. Each move is one :class:`CurriculumRecord`
+    (with ``demo_index``). Logged after every counted episode: ``curriculum/stage``,
+    ``curriculum/per_demo_stage_mean``, ``curriculum/per_demo_stage_max``, ``curriculum/demos_at_start``
+    (share of demos at stage 0), ``curriculum/demos_solved`` (share with ``per_demo_successes``
+    successes in a row at stage 0), the step counters, and ``curriculum/per_demo_stages``, a
+    histogram of the per-demo stages (TensorBoard only).
+
+    :meth:`state_dict` / :meth:`load_state_dict` give the whole curriculum state (stage, window,
+    best, per-demo state, step counters, history) as JSON-able data, for checkpoints kept outside
+    the model.
+
     Args:
         threshold: beta, in (0, 1]: with ``gate="absolute"`` the success rate needed to move one stage
             back, with ``gate="relative"`` the share of the best success so far.
@@ -137,10 +163,16 @@ class CurriculumCallback(BaseCallback):
         deterministic: evaluate the greedy policy.
         stage_check: ``"evaluation"`` (greedy evaluation episodes) or ``"training"`` (the window
             of training episodes); ``eval_freq``, ``eval_every_episodes``, ``n_eval_episodes``,
-            ``eval_env`` and ``deterministic`` apply to the first only, ``window`` to the second.
+            ``eval_env`` and ``deterministic`` apply to the first only, ``window`` to the second;
+            ``None`` (default): ``"evaluation"``, or ``"training"`` with ``per_demo=True``.
         window: in the training mode, the number of training episodes at the current stage whose
             success rate decides (no decision before ``window`` of them have ended).
         gate: ``"absolute"`` or ``"relative"`` (see above).
+        per_demo: per-demo stages decided from training episodes (see above) instead of one global stage.
+        per_demo_successes: RFCL's ``m``: consecutive successes at a demo's stage that move it back.
+        per_demo_delta: stages a demo moves back at a time.
+        per_demo_done_weight: sampling weight of a demo at stage 0, in (0, 1] (a demo at its top
+            stage weighs 1).
         verbose: 1 prints every stage change.
     """
 
@@ -152,15 +184,36 @@ class CurriculumCallback(BaseCallback):
         eval_env: gym.Env[Any, Any] | VecEnv | None = None,
         deterministic: bool = True,
         eval_every_episodes: int | None = None,
-        stage_check: str = "evaluation",
+        stage_check: str | None = None,
         window: int = 10,
         final_stage_eval_freq: int | None = None,
         gate: str = "absolute",
+        per_demo: bool = False,
+        per_demo_successes: int = 3,
+        per_demo_delta: int = 1,
+        per_demo_done_weight: float = DEFAULT_DONE_WEIGHT,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         if gate not in GATES:
             raise ValueError(f"gate must be one of {GATES}, got {gate!r}")
+        if not isinstance(per_demo, (bool, np.bool_)):
+            raise ValueError(f"per_demo must be True or False, got {per_demo!r}")
+        self.per_demo = bool(per_demo)
+        self.per_demo_successes, self.per_demo_delta, self.per_demo_done_weight = validate_per_demo_settings(
+            per_demo_successes, per_demo_delta, per_demo_done_weight
+        )
+        if self.per_demo:
+            if stage_check not in (None, "training"):
+                raise ValueError(
+                    f"per_demo=True decides from training episodes and runs no evaluation episode; "
+                    f"stage_check must be None or 'training', got {stage_check!r}"
+                )
+            if gate != "absolute":
+                raise ValueError("per_demo=True moves a demo after per_demo_successes successes in a row; "
+                                 f"it has no gate, got gate={gate!r}")  # fmt: skip
+            stage_check = "training"
+        stage_check = "evaluation" if stage_check is None else stage_check
         self.gate = gate
         self.best_success: float | None = None
         if final_stage_eval_freq is not None and final_stage_eval_freq < 1:
@@ -196,6 +249,9 @@ class CurriculumCallback(BaseCallback):
         self.history: list[CurriculumRecord] = []
         self._outcomes: deque[bool] = deque(maxlen=window)
         self._episode_start_stage: np.ndarray = np.zeros(0, dtype=np.int64)
+        #: The per-demo state (``per_demo=True``), built when training starts.
+        self.demo_stages: PerDemoStages | None = None
+        self._loaded_state: dict[str, Any] | None = None
 
     def _init_callback(self) -> None:
         assert self.training_env is not None
@@ -226,16 +282,52 @@ class CurriculumCallback(BaseCallback):
         if len(num_stages) != 1:
             raise ValueError(f"the training envs have different num_stages {sorted(num_stages)}")
         self.num_stages = num_stages.pop()
-        saved = getattr(self.model, STAGE_ATTRIBUTE, None)
+        loaded = self._loaded_state or {}
+        saved = loaded.get("stage", getattr(self.model, STAGE_ATTRIBUTE, None))
         self._apply_stage(int(saved) if saved is not None else int(min(stages)))
-        best = getattr(self.model, BEST_ATTRIBUTE, None)
+        best = loaded.get("best_success", getattr(self.model, BEST_ATTRIBUTE, None))
         self.best_success = None if best is None else float(best)
-        if self.stage_check == "training":
+        if self.stage_check == "training" and not self.per_demo:
             self._outcomes.clear()
-            self._outcomes.extend(getattr(self.model, WINDOW_ATTRIBUTE, None) or [])
+            self._outcomes.extend(loaded.get("window", getattr(self.model, WINDOW_ATTRIBUTE, None)) or [])
             self._store_window()
+        if self.per_demo:
+            self._init_per_demo(loaded.get("per_demo", getattr(self.model, PER_DEMO_ATTRIBUTE, None)))
         # The episodes under way when training starts began at the envs' stage before this call set it.
         self._episode_start_stage = np.asarray(stages, dtype=np.int64)
+
+    def _init_per_demo(self, saved: dict[str, Any] | None) -> None:
+        """Build the per-demo state (from ``saved`` where resuming) and push it to every training env."""
+        assert self.training_env is not None
+        try:
+            lengths = self.training_env.get_attr("demo_lengths")
+        except AttributeError:
+            raise ValueError(
+                "per_demo=True needs demo-replay envs (made with demos=..., DemoReplayCurriculum); "
+                "these envs have no demo_lengths (a guide curriculum has no demos to keep stages for)"
+            ) from None
+        if any(list(other) != list(lengths[0]) for other in lengths[1:]):
+            raise ValueError("per_demo=True needs every training env to replay the same demo set")
+        self.demo_stages = PerDemoStages(
+            lengths[0], self.num_stages, self.stage, self.per_demo_successes, self.per_demo_delta,
+            self.per_demo_done_weight,
+        )  # fmt: skip
+        if saved is not None:
+            self.demo_stages.load_state_dict(saved)
+        self._push_demo_stages()
+
+    def _push_demo_stages(self) -> None:
+        """Send the per-demo stages and weights to every training env; store the state on the model."""
+        assert self.training_env is not None and self.demo_stages is not None
+        self.training_env.env_method("set_demo_stages", self.demo_stages.stages.tolist(),
+                                     self.demo_stages.weights().tolist())  # fmt: skip
+        self.stage = int(np.max(self.demo_stages.stages))
+        setattr(self.model, STAGE_ATTRIBUTE, self.stage)
+        self._store_per_demo()
+
+    def _store_per_demo(self) -> None:
+        assert self.demo_stages is not None
+        setattr(self.model, PER_DEMO_ATTRIBUTE, self.demo_stages.state_dict())
 
     def _apply_stage(self, stage: int) -> None:
         assert self.training_env is not None
@@ -278,7 +370,9 @@ class CurriculumCallback(BaseCallback):
         return True
 
     def _on_step(self) -> bool:
-        if self.stage_check == "training":
+        if self.per_demo:
+            self._check_per_demo()
+        elif self.stage_check == "training":
             self._check_training_episodes()
         elif self._due():
             self._check_by_evaluation()
@@ -310,6 +404,79 @@ class CurriculumCallback(BaseCallback):
             self._store_window()
             if len(self._outcomes) == self.window:
                 self._decide(float(np.mean(self._outcomes)))
+
+    def _check_per_demo(self) -> None:
+        """Count the training episodes that ended this step at their demo's stage; move demos; log."""
+        assert self.demo_stages is not None
+        dones, infos = self.locals["dones"], self.locals["infos"]
+        ended = np.flatnonzero(dones)
+        if len(ended) == 0:
+            return
+        moved = False
+        for i in ended:
+            info = infos[i]
+            if "demo_index" not in info or "demo_stage" not in info or "is_success" not in info:
+                raise KeyError(
+                    "per_demo=True needs info['demo_index'], info['demo_stage'] and info['is_success'] at every "
+                    f"episode end (DemoReplayCurriculum adds the first two once per-demo stages are set); got "
+                    f"{sorted(info)}"
+                )
+            demo, started_at = int(info["demo_index"]), int(info["demo_stage"])
+            if self.demo_stages.record(demo, started_at, bool(info["is_success"])):
+                moved = True
+                new_stage = int(self.demo_stages.stages[demo])
+                self.history.append(
+                    CurriculumRecord(self.num_timesteps, self.replay_steps(), self.eval_steps, started_at,
+                                     1.0, new_stage, demo_index=demo)  # fmt: skip
+                )
+                if self.verbose >= 1:
+                    print(f"curriculum: demo {demo} passed stage {started_at}, now stage {new_stage}")
+        if moved:
+            self._push_demo_stages()
+        else:
+            self._store_per_demo()
+        self._log_per_demo()
+
+    def _log_per_demo(self) -> None:
+        assert self.demo_stages is not None
+        self.logger.record("curriculum/stage", self.stage)
+        for key, value in self.demo_stages.summary().items():
+            self.logger.record(f"curriculum/{key}", value)
+        self.logger.record("curriculum/per_demo_stages", self.demo_stages.stages.copy(),
+                           exclude=("stdout", "log", "json", "csv"))  # fmt: skip
+        self.logger.record("curriculum/replay_steps", self.replay_steps())
+        self.logger.record("curriculum/eval_steps", self.eval_steps)
+        self.logger.record("curriculum/restored_starts", self.restored_starts())
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole curriculum state as JSON-able data: stage, window, best, per-demo state, counters, history.
+
+        What is not on the model too (``replay_steps``, ``eval_steps``, ``history``) belongs in a
+        checkpoint beside it; :meth:`load_state_dict` before ``learn`` resumes from it.
+        """
+        replay = self.replay_steps() if self.training_env is not None else self.replay_steps_offset
+        return {
+            "stage": None if self.stage < 0 else self.stage,
+            "best_success": self.best_success,
+            "window": [bool(outcome) for outcome in self._outcomes],
+            "per_demo": None if self.demo_stages is None else self.demo_stages.state_dict(),
+            "replay_steps": int(replay),
+            "eval_steps": int(self.eval_steps),
+            "history": [dataclasses.asdict(record) for record in self.history],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Resume from :meth:`state_dict` (call before ``learn``; it wins over what the model carries).
+
+        The counters and history apply now; stage, window, best and per-demo state when training
+        starts (they are checked against the envs then).
+        """
+        self.replay_steps_offset = int(state.get("replay_steps", 0))
+        self.eval_steps = int(state.get("eval_steps", 0))
+        self.history = [CurriculumRecord(**record) for record in state.get("history", [])]
+        self._loaded_state = {
+            key: state[key] for key in ("stage", "best_success", "window", "per_demo") if state.get(key) is not None
+        }
 
     def passes(self, success: float) -> bool:
         """Whether ``success`` at the current stage passes the gate (before this check updates the best)."""
@@ -346,7 +513,11 @@ class CurriculumCallback(BaseCallback):
 
 @dataclass(frozen=True)
 class CurriculumRecord:
-    """One curriculum evaluation: counters at that time, the stage evaluated, its success, the new stage."""
+    """One curriculum evaluation: counters at that time, the stage evaluated, its success, the new stage.
+
+    With per-demo stages, one record per move of one demo (``demo_index``): ``evaluated_stage`` is the
+    demo's old stage, ``stage`` its new one, ``success`` 1.0 (its last episodes all succeeded).
+    """
 
     timesteps: int
     replay_steps: int
@@ -354,6 +525,7 @@ class CurriculumRecord:
     evaluated_stage: int
     success: float
     stage: int
+    demo_index: int | None = None
 
 
 def q_values(model: BaseAlgorithm, observations: np.ndarray) -> np.ndarray:
