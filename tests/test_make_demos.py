@@ -70,12 +70,13 @@ def test_noisy_demos_store_labels_replay_exactly_and_resume_from_chunks(tmp_path
     from dgql_sb3.buffers import demo_transitions
 
     out = tmp_path / "noisy.npz"
-    main(["bingrasp", "--episodes", "3", "--seed", "40", "--execution-noise", "0.3", "--chunk-size", "2",
+    main(["bingrasp", "--episodes", "3", "--seed", "100", "--execution-noise", "0.3", "--chunk-size", "2",
           "--out", str(out)])  # fmt: skip
     demo_set = load_demos(out)
     assert not (tmp_path / "noisy.npz.chunks").exists(), "the chunks are removed once the set is written"
     assert demo_set.has_expert_actions and demo_set.extras["execution_noise_std"] == "0.3"
-    assert int(demo_set.extras["scenes_tried"]) == demo_set[-1].reset_seed + 1 - 40
+    # Scenes 102 and 103 fail under this noise (only successes are kept): a chunk may start on a failed scene.
+    assert [d.reset_seed for d in demo_set] == [100, 101, 104] and demo_set.extras["scenes_tried"] == "5"
     executed, labels = np.concatenate([d.actions for d in demo_set]), demo_set.expert_actions()
     motion = np.abs(executed[:, :4] - labels[:, :4])
     assert motion.mean() > 0.1 and motion.max() <= 2.0  # perturbed motion, within the bounds
@@ -89,18 +90,21 @@ def test_noisy_demos_store_labels_replay_exactly_and_resume_from_chunks(tmp_path
         assert rewards == demo.rewards.tolist() and rewards[-1] == 1.0 and demo.success
     env.close()
     assert len(demo_transitions(demo_set, "DGQL/BinGraspState-v0")) == len(executed)  # checks the same, in the buffers
-    # Resumable: an interrupted recording (2 chunks of 1 demo) continues to the same set.
-    noise = ExecutionNoise(0.3)
-    record_demo_set(2, seed=40, progress=False, noise=noise, chunk_dir=tmp_path / "chunks", chunk_size=1)
-    assert sorted(p.name for p in (tmp_path / "chunks").iterdir()) == ["chunk_00000.npz", "chunk_00001.npz"]
-    resumed = record_demo_set(3, seed=40, progress=False, noise=noise, chunk_dir=tmp_path / "chunks", chunk_size=1)
-    assert [d.reset_seed for d in resumed] == [d.reset_seed for d in demo_set]
-    for a, b in zip(resumed, demo_set, strict=True):
-        np.testing.assert_array_equal(a.actions, b.actions)
-        np.testing.assert_array_equal(a.expert_actions, b.expert_actions)
-    assert resumed.extras["scenes_tried"] == demo_set.extras["scenes_tried"]
+    # Resumable: an interrupted recording (2 chunks of 1 demo) continues to the same set, and a run
+    # after the last chunk (the third starts on failed scene 102) only reads them back.
+    noise, chunks = ExecutionNoise(0.3), tmp_path / "chunks"
+    record_demo_set(2, seed=100, progress=False, noise=noise, chunk_dir=chunks, chunk_size=1)
+    assert sorted(p.name for p in chunks.iterdir()) == ["chunk_00000.npz", "chunk_00001.npz"]
+    for _ in range(2):
+        resumed = record_demo_set(3, seed=100, progress=False, noise=noise, chunk_dir=chunks, chunk_size=1)
+        assert [d.reset_seed for d in resumed] == [100, 101, 104]
+        for a, b in zip(resumed, demo_set, strict=True):
+            np.testing.assert_array_equal(a.actions, b.actions)
+            np.testing.assert_array_equal(a.expert_actions, b.expert_actions)
+        assert resumed.extras["scenes_tried"] == "5"
+    assert load_demos(chunks / "chunk_00002.npz").extras["chunk_first_seed"] == "102"
     with pytest.raises(ValueError, match="belongs to another recording"):
-        record_demo_set(3, seed=40, progress=False, noise=ExecutionNoise(0.1), chunk_dir=tmp_path / "chunks")
+        record_demo_set(3, seed=100, progress=False, noise=ExecutionNoise(0.1), chunk_dir=chunks)
 
 
 @pytest.mark.robot

@@ -403,7 +403,7 @@ def record_demo_set(
         demos, next_seed = _load_chunks(chunks, seed, env_kwargs, extras)
     try:
         _record_into(demos, num_demos, next_seed, env, noise, progress,
-                     None if chunks is None else lambda done, after: _save_chunk(chunks, done, after, demo_set),
+                     None if chunks is None else lambda *chunk: _save_chunk(chunks, *chunk, demo_set),
                      chunk_size)  # fmt: skip
     finally:
         env.close()
@@ -418,13 +418,14 @@ def _record_into(
     env: BinGraspEnv,
     noise: ExecutionNoise | None,
     progress: bool,
-    save_chunk: Callable[[list[Demo], int], None] | None,
+    save_chunk: Callable[[list[Demo], int, int], None] | None,
     chunk_size: int,
 ) -> None:
     """Append successful demos from scenes ``next_seed, ...`` until ``demos`` holds ``num_demos``."""
     from tqdm import tqdm
 
     first_tried, first_count = next_seed, len(demos)
+    chunk_start = next_seed  # the first scene the pending chunk tried (it may have failed)
     pending: list[Demo] = []
     with tqdm(total=num_demos, initial=min(len(demos), num_demos), desc="BinGrasp expert demos", unit="demo",
               disable=not progress) as bar:  # fmt: skip
@@ -445,19 +446,25 @@ def _record_into(
             demos.append(demo)
             pending.append(demo)
             if save_chunk is not None and (len(pending) == chunk_size or len(demos) == num_demos):
-                save_chunk(pending, next_seed)
-                pending = []
+                save_chunk(pending, chunk_start, next_seed)
+                pending, chunk_start = [], next_seed
             bar.update(1)
             bar.set_postfix(success_rate=f"{(len(demos) - first_count) / (next_seed - first_tried):.3f}")
 
 
-def _save_chunk(folder: Path, demos: list[Demo], next_seed: int, make_set: Callable[..., DemoSet]) -> None:
-    """Save ``demos`` as the next chunk; its ``extras`` say where the recording goes on (``next_seed``)."""
+def _save_chunk(
+    folder: Path, demos: list[Demo], first: int, next_seed: int, make_set: Callable[..., DemoSet]
+) -> None:
+    """Save ``demos`` (of scenes ``first`` to ``next_seed - 1``) as the next chunk of ``folder``.
+
+    Its ``extras`` say which scenes it tried, so that a resumed recording goes on at ``next_seed``.
+    """
     index = len(sorted(folder.glob("chunk_*.npz"))) if folder.is_dir() else 0
     chunk = make_set(demos, next_seed)
-    first = demos[0].reset_seed
     chunk = DemoSet(chunk.env_id, chunk.env_kwargs, chunk.demos, chunk.package_version,
-                    {**chunk.extras, "chunk_first_seed": str(first), "chunk_next_seed": str(next_seed)},
+                    {**chunk.extras, "chunk_first_seed": str(first), "chunk_next_seed": str(next_seed),
+                     "scenes_tried": str(next_seed - first),
+                     "expert_success_rate": f"{len(demos) / (next_seed - first):.4f}"},
                     chunk.dynamics_version)  # fmt: skip
     save_demos(chunk, folder / _CHUNK_NAME.format(index))
 
