@@ -27,7 +27,8 @@ from stable_baselines3 import SAC  # noqa: E402
 
 import dgql_envs  # noqa: E402
 from dgql_sb3 import AWAC, CQLQTOpt, QTOpt  # noqa: E402
-from dgql_sb3.experiments.grasping import PRESETS, hyperparams, model_kwargs  # noqa: E402
+from dgql_sb3.experiments.grasping import PRESETS, hyperparams  # noqa: E402
+from dgql_sb3.experiments.hyperparams import model_kwargs  # noqa: E402
 
 ENV_ID = PRESETS["cpu"].plain_id
 GRADIENT_STEPS = 100

@@ -10,8 +10,9 @@ pytest.importorskip("dgql_envs.bingrasp._robosuite")
 
 import dgql_envs  # noqa: E402
 from dgql_envs.bingrasp.task import OBJECT_SPECS  # noqa: E402
-from dgql_sb3.experiments import bingrasp_run, stage_probe  # noqa: E402
+from dgql_sb3.experiments import bingrasp_run  # noqa: E402
 from dgql_sb3.experiments.hyperparams import model_kwargs, read_hyperparams  # noqa: E402
+from dgql_sb3.experiments.probes import stage_probe  # noqa: E402
 
 pytestmark = pytest.mark.robot
 
@@ -70,7 +71,7 @@ def test_overrides_reach_the_model_and_are_recorded(tmp_path):
 
 
 def test_the_fixed_stage_check_runs_both_inputs_and_skips_finished_runs(tmp_path, capsys):
-    from dgql_sb3.experiments import fixed_stage
+    from dgql_sb3.experiments.probes import fixed_stage
 
     out = tmp_path / "fixed.json"
     argv = ["--stage", "14", "--steps", "40", "--eval-every", "20", "--episodes", "1", "--out", str(out)]

@@ -44,7 +44,7 @@ def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_saved_models_are_the_jobs_final_policies_and_the_stage_probe_reads_them(suite: Path, capsys) -> None:
-    from dgql_sb3.experiments import stage_probe
+    from dgql_sb3.experiments.probes import stage_probe
 
     models = suite / "models"
     jobs = grasping.suite_jobs(grasping.METHODS, QUICK.conditions, 1)
@@ -77,7 +77,7 @@ def test_saved_models_are_the_jobs_final_policies_and_the_stage_probe_reads_them
 
 
 def test_the_imitation_probe_measures_saved_policies_against_the_demos(suite: Path, capsys) -> None:
-    from dgql_sb3.experiments import imitation_probe
+    from dgql_sb3.experiments.probes import imitation_probe
 
     models = suite / "models"
     imitation_probe.main([str(models / "bc__demos100__seed0.zip"), str(models / "sac__demos100__seed0.zip"),
@@ -393,8 +393,8 @@ def test_a_worker_whose_suite_died_before_it_started_ends_at_once() -> None:
 
 def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
     from dgql_sb3.buffers import demo_transitions
-    from dgql_sb3.experiments import bc_copycat
-    from dgql_sb3.experiments.imitation_probe import GRIP_COMMAND_FEATURE, STATE_ID
+    from dgql_sb3.experiments.probes import bc_copycat
+    from dgql_sb3.experiments.probes.imitation_probe import GRIP_COMMAND_FEATURE, STATE_ID
 
     demos = dgql_envs.load_demos(dgql_envs.shipped_demos("bingrasp_100.npz"))
     replayed = demo_transitions(dataclasses.replace(demos, demos=demos.demos[:2]), STATE_ID, {"object_centric": True})
@@ -405,8 +405,8 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
     columns = [i for i in range(replayed.observations.shape[1]) if i != GRIP_COMMAND_FEATURE]
     assert (hidden.observations[:, columns] == replayed.observations[:, columns]).all()  # nothing else changed
     result = subprocess.run(
-        [sys.executable, "-m", "dgql_sb3.experiments.bc_copycat", "--demos", "demos/bingrasp_100.npz", "--seeds", "1",
-         "--scenes", "1", "--updates", "20"],
+        [sys.executable, "-m", "dgql_sb3.experiments.probes.bc_copycat", "--demos", "demos/bingrasp_100.npz",
+         "--seeds", "1", "--scenes", "1", "--updates", "20"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]

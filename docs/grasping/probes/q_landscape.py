@@ -20,7 +20,7 @@ import torch as th
 
 import dgql_envs  # noqa: F401 (registers the ids)
 from dgql_sb3.experiments.hyperparams import read_hyperparams
-from dgql_sb3.experiments.stage_probe import ALGOS, NormalizedObservations, algo_of
+from dgql_sb3.experiments.probes.stage_probe import ALGOS, NormalizedObservations, algo_of
 from dgql_sb3.qtopt import QTOpt
 
 ROWS = (

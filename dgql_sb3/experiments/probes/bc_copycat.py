@@ -1,13 +1,13 @@
 """Does BC on BinGrasp copy the gripper command in force? Clone with that one feature kept, and hidden.
 
-``python -m dgql_sb3.experiments.bc_copycat --demos demos/bingrasp_1000.npz --seeds 3`` trains the
+``python -m dgql_sb3.experiments.probes.bc_copycat --demos demos/bingrasp_1000.npz --seeds 3`` trains the
 suite's BC entry (``hyperparams/bc.yml``, ``DGQL/BinGraspState-v0``: its learning rate, batch, net,
 observation normalization and ``n_timesteps * gradient_steps`` updates) on the demos twice per seed:
 as the suite does, and with the observation's gripper command (the grip in force, which the expert
 changes once per demo) set to 0 in every demo transition and at every step of the clone's own
 episodes. It prints, per clone, how it closes where the expert starts to close on its own training
 states (open loop) and, from the true start on ``--scenes`` validation scenes, the closed-loop
-measures of :mod:`dgql_sb3.experiments.imitation_probe` (success, closes, reaches and closes at the
+measures of :mod:`dgql_sb3.experiments.probes.imitation_probe` (success, closes, reaches and closes at the
 grasp pose), then each variant's mean and std over seeds.
 
 A clone that only learnt to repeat the command in force never starts a grasp in closed loop;
@@ -30,10 +30,15 @@ import torch as th
 import dgql_envs
 from dgql_sb3 import BC
 from dgql_sb3.buffers import DemoTransitions, demo_transitions
-from dgql_sb3.experiments.grasping import make_bc
+from dgql_sb3.experiments.grasping.jobs import make_bc
 from dgql_sb3.experiments.hyperparams import read_hyperparams
-from dgql_sb3.experiments.imitation_probe import GRIP_COMMAND_FEATURE, STATE_ID, closed_loop_episode, open_loop_fit
-from dgql_sb3.experiments.stage_probe import NormalizedObservations
+from dgql_sb3.experiments.probes.imitation_probe import (
+    GRIP_COMMAND_FEATURE,
+    STATE_ID,
+    closed_loop_episode,
+    open_loop_fit,
+)
+from dgql_sb3.experiments.probes.stage_probe import NormalizedObservations
 
 VARIANTS = ("kept", "hidden")
 

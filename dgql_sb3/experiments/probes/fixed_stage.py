@@ -1,6 +1,6 @@
 """QT-Opt at one fixed BinGrasp curriculum stage, with raw and with normalized observations.
 
-``python -m dgql_sb3.experiments.fixed_stage --stage 13 --seeds 0 1 2`` trains QT-Opt (the
+``python -m dgql_sb3.experiments.probes.fixed_stage --stage 13 --seeds 0 1 2`` trains QT-Opt (the
 ``DGQL/BinGraspStateReplay-v0`` entry of ``hyperparams/qtopt.yml``, its callback left out) on
 resets fixed at ``--stage`` for ``--steps`` policy steps, once with the entry's ``normalize``
 setting switched off (raw state features) and once on (``VecNormalize`` of the observations), and

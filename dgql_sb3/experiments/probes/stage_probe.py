@@ -1,6 +1,6 @@
 """What a trained BinGrasp model believes at a curriculum stage: Q of a few fixed actions, greedy success.
 
-``python -m dgql_sb3.experiments.stage_probe MODEL.zip --stage 13`` resets
+``python -m dgql_sb3.experiments.probes.stage_probe MODEL.zip --stage 13`` resets
 ``DGQL/BinGraspStateReplay-v0`` (the env settings of the model's run, ``MODEL.json`` of
 ``bingrasp_run``, when it is there, else of ``hyperparams/qtopt.yml``; no start reuse) at the
 stage on ``--episodes`` seeds and prints, averaged over those starts:

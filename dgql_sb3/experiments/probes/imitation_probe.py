@@ -1,6 +1,6 @@
 """How closely a BinGrasp policy imitates the scripted expert: on the demos' states, and in closed loop.
 
-``python -m dgql_sb3.experiments.imitation_probe MODEL.zip [MODEL.zip ...]`` prints, per model:
+``python -m dgql_sb3.experiments.probes.imitation_probe MODEL.zip [MODEL.zip ...]`` prints, per model:
 
 * **Open loop** (the demos' own states, replayed without noise in ``DGQL/BinGraspState-v0``): the
   squared error of the policy's mean action on each action dim ``[dx, dy, dz, dyaw, grip,
@@ -21,7 +21,7 @@ the demos' states but drifts off them in closed loop" (grasp pose not reached) a
 but does not close" (closes at the grasp pose rarely while reaching it). Any model the grasping
 suite saves with a policy (BC, SAC, AWAC, QT-Opt: its CEM argmax) reads, with its
 ``.vecnormalize.pkl`` statistics where they are beside it (``--algo`` as in
-:mod:`dgql_sb3.experiments.stage_probe`).
+:mod:`dgql_sb3.experiments.probes.stage_probe`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import dgql_envs
 from dgql_envs.demos import DemoSet
 from dgql_sb3.buffers import DemoTransitions, demo_transitions
 from dgql_sb3.experiments.hyperparams import read_hyperparams
-from dgql_sb3.experiments.stage_probe import ALGOS, NormalizedObservations, algo_of
+from dgql_sb3.experiments.probes.stage_probe import ALGOS, NormalizedObservations, algo_of
 
 STATE_ID = "DGQL/BinGraspState-v0"
 ACTION_DIMS = ("dx", "dy", "dz", "dyaw", "grip", "terminate")

@@ -1,0 +1,310 @@
+"""One job of the grasping suite: train a (method, condition, seed), record its accounting, write its file.
+
+:func:`run_job` is the whole of a job; :class:`JobRecorder` charges env steps to the budget,
+evaluates from the true start and checkpoints (:mod:`dgql_sb3.experiments.grasping.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+from tqdm import tqdm
+
+import dgql_envs
+from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
+from dgql_sb3.callbacks import CurriculumCallback, CurriculumRecord
+from dgql_sb3.experiments.bingrasp_run import build_callbacks, true_start_success, write_json_atomically
+from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, RESUME_SEED_STRIDE, JobCheckpoint
+from dgql_sb3.experiments.grasping.presets import (
+    Job,
+    Preset,
+    demo_path,
+    held_out_seeds,
+    hyperparams,
+    job_hyperparams,
+    observation_kwargs,
+    preset_record,
+)
+from dgql_sb3.experiments.grasping.report import load_job_result
+from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, model_kwargs, normalize_kwargs
+
+RESULT_VERSION = 1
+
+
+def check_finished_job(path: Path, job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> None:
+    """Raise unless the finished job at ``path`` is valid and ran this preset with today's YAML entries."""
+    result = load_job_result(path, preset)
+    if result.get("hyperparams") != job_hyperparams(job, preset, folder):
+        raise ValueError(
+            f"{path} was trained with other hyperparameters than hyperparams/*.yml gives now "
+            f"(recorded: {result.get('hyperparams', 'none, an older job file')}); delete it to rerun the job "
+            "with today's entries, or use another --out"
+        )
+
+
+def checkpoint_folder(out: Path, job: Job) -> Path:
+    """Where a running job of ``out`` keeps its checkpoints (:mod:`dgql_sb3.experiments.grasping.checkpoint`)."""
+    return out / "jobs" / ".checkpoints" / job.name
+
+
+def skip_finished_job(out: Path, job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> None:
+    """Check a finished job of ``out`` (:func:`check_finished_job`) and remove a checkpoint it left behind
+    (a job cut off after its result file was written, before its cleanup)."""
+    check_finished_job(out / "jobs" / f"{job.name}.json", job, preset, folder)
+    shutil.rmtree(checkpoint_folder(out, job), ignore_errors=True)
+
+
+class JobRecorder(BaseCallback):
+    """Charges env steps to the budget, evaluates from the true start on the held-out scenes, stops at the budget.
+
+    With ``checkpoint``, it also writes a checkpoint every ``checkpoint_every`` env steps (its own
+    counters, the curriculum's, and ``extra_state()``); ``resumed`` is the state of the checkpoint a
+    resumed job starts from (its counters carried on, no second evaluation at the start).
+    """
+
+    def __init__(
+        self, budget: int, every: int, eval_env: gym.Env[Any, Any], seeds: list[int],
+        curriculum: CurriculumCallback | None, bar: tqdm[Any], checkpoint: JobCheckpoint | None = None,
+        checkpoint_every: int = CHECKPOINT_EVERY, resumed: dict[str, Any] | None = None,
+        extra_state: Callable[[], dict[str, Any]] = dict,
+    ) -> None:  # fmt: skip
+        super().__init__()
+        self.budget, self.every, self.eval_env, self.seeds = budget, every, eval_env, seeds
+        self.curriculum, self.bar = curriculum, bar
+        self.checkpoint, self.checkpoint_every, self.extra_state = checkpoint, checkpoint_every, extra_state
+        self.curve: list[list[float]] = []
+        self.true_start_steps = 0
+        self._next_eval = 0
+        self._next_checkpoint = checkpoint_every
+        self.replay_offset = 0
+        self.resumed = resumed is not None
+        if resumed is not None:
+            self.curve = [list(point) for point in resumed["curve"]]
+            self.true_start_steps = int(resumed["true_start_steps"])
+            self._next_eval, self._next_checkpoint = int(resumed["next_eval"]), int(resumed["next_checkpoint"])
+            self.replay_offset = int(resumed["replay_steps"])
+            if curriculum is not None:
+                curriculum.replay_steps_offset = self.replay_offset
+                curriculum.eval_steps = int(resumed["eval_steps"])
+                curriculum.history = [CurriculumRecord(**record) for record in resumed["history"]]
+
+    def replay_steps(self) -> int:
+        assert self.training_env is not None
+        if not self.training_env.has_attr("total_replay_steps"):
+            return self.replay_offset
+        return self.replay_offset + int(sum(self.training_env.get_attr("total_replay_steps")))
+
+    def eval_steps(self) -> int:
+        return 0 if self.curriculum is None else self.curriculum.eval_steps
+
+    def env_steps(self) -> int:
+        return self.num_timesteps + self.replay_steps() + self.eval_steps()
+
+    def evaluate(self) -> None:
+        success, steps = true_start_success(self.model, self.eval_env, self.seeds)  # type: ignore[arg-type]
+        self.true_start_steps += steps
+        self.curve.append([self.env_steps(), success])
+
+    def _on_training_start(self) -> None:
+        if not self.resumed:
+            self.evaluate()
+            self._next_eval = self.every
+
+    def _on_step(self) -> bool:
+        env_steps = self.env_steps()
+        self.bar.update(min(env_steps, self.budget) - self.bar.n)
+        if env_steps >= self._next_eval:
+            self.evaluate()
+            self._next_eval = (env_steps // self.every + 1) * self.every
+        due = self.checkpoint is not None and self.checkpoint_every > 0
+        if due and self._next_checkpoint <= env_steps < self.budget:
+            self._next_checkpoint = (env_steps // self.checkpoint_every + 1) * self.checkpoint_every
+            self.save_checkpoint()
+        return env_steps < self.budget
+
+    def save_checkpoint(self) -> None:
+        assert self.checkpoint is not None
+        history = [] if self.curriculum is None else [dataclasses.asdict(r) for r in self.curriculum.history]
+        self.checkpoint.save(self.model, {  # type: ignore[arg-type]
+            "replay_steps": self.replay_steps(), "eval_steps": self.eval_steps(), "curve": self.curve,
+            "true_start_steps": self.true_start_steps, "next_eval": self._next_eval,
+            "next_checkpoint": self._next_checkpoint, "history": history, **self.extra_state(),
+        })  # fmt: skip
+
+
+def make_bc(entry: dict[str, Any], env: gym.Env, demos: Any, seed: int, device: str = "cpu", **kwargs: Any) -> BC:
+    """The BC of a ``bc.yml`` entry on ``env``, not yet trained (``pretrain`` it).
+
+    Where the entry normalizes, ``env`` goes behind a ``VecNormalize`` whose statistics come from the
+    demos' observations (``DemoLearnerMixin``) and then stay frozen. ``demos`` is a demo file or
+    ``DemoTransitions``; ``kwargs`` go to ``BC`` (``demo_env_id``, ``demo_env_kwargs``).
+    """
+    bc_env: Any = env
+    normalize = normalize_kwargs(entry)
+    if normalize is not None:
+        bc_env = VecNormalize(DummyVecEnv([lambda: env]), **normalize)
+    return BC(entry["policy"], bc_env, demos=demos, seed=seed, device=device,
+              **model_kwargs(entry, drop=("demos", "gradient_steps", "demo_env_id")), **kwargs)  # fmt: skip
+
+
+def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
+            folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None,
+            checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:  # fmt: skip
+    """Train one (method, condition, seed), write its result file and return the result.
+
+    With ``save_models``, the final model also goes to ``out/models/<job>.zip`` (its VecNormalize
+    statistics beside it as ``<job>.vecnormalize.pkl``): the policy the last true-start check measured.
+    ``folder`` holds the YAML files to read, ``scene_seeds`` the true-start scenes instead of the
+    held-out ones (both for tuning: :mod:`dgql_sb3.experiments.grasping_tuning`).
+
+    A job with env steps writes a checkpoint every ``checkpoint_every`` env steps (0: none) under
+    ``out/jobs/.checkpoints/<job>/`` and, when run again after it was cut off, resumes from the newest
+    one (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
+    """
+    th.set_num_threads(1)
+    start, cpu_start = time.perf_counter(), time.process_time()
+    seeds = held_out_seeds(preset) if scene_seeds is None else list(scene_seeds)
+    demos = demo_path(preset, job.condition, out / "jobs" / ".demos")
+    num_demos = len(dgql_envs.load_demos(demos).demos)
+    observation = observation_kwargs(preset, folder)
+    eval_env = gym.make(preset.plain_id, **observation)
+    bar = tqdm(total=preset.budget, desc=job.name, position=bar_position, leave=False,
+               disable=bar_position is None, unit="step")  # fmt: skip
+    offline_steps = 0
+    resumes: list[dict[str, Any]] = []
+    algo_cls: type[OffPolicyAlgorithm]
+    if job.method in ("bc", "guide"):
+        entry = hyperparams(preset, "bc", preset.plain_id, folder)
+        bc = make_bc(entry, gym.make(preset.plain_id, **observation), demos, job.seed, preset.device,
+                     demo_env_id=preset.plain_id, demo_env_kwargs=observation)  # fmt: skip
+        bc_statistics = bc.get_vec_normalize_env()
+        offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
+        bc.pretrain(offline_steps)
+    if job.method == "bc":
+        # The clone learns from the demos only: nothing of the env budget is spent.
+        success, true_start_steps = true_start_success(bc, eval_env, seeds)  # type: ignore[arg-type]
+        curve, env_steps, policy_steps, replay_steps, eval_steps = [[0, success]], 0, 0, 0, 0
+        stage_curve: list[list[float]] = []
+        if save_models:
+            bc.save(out / "models" / f"{job.name}.zip")
+            if bc_statistics is not None:
+                bc_statistics.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
+    else:
+        if job.method == "guide":
+            guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
+            bc.save(guide_path)
+            guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
+            if bc_statistics is not None:  # the guide sees what the clone learnt from
+                bc_statistics.save(str(guide_statistics))
+            dgql_entry = hyperparams(preset, "qtopt", preset.replay_id, folder)
+            entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": dgql_entry["callback"]}
+            lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
+            horizon = math.ceil(float(np.mean(lengths)))
+            env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
+                                          "guide_horizon": horizon, **observation}  # fmt: skip
+            if bc_statistics is not None:
+                env_kwargs["guide_normalization"] = str(guide_statistics)
+            if "num_stages" in dgql_entry.get("env_kwargs", {}):
+                env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
+            env_id, algo_cls = "DGQL/Guided-v0", QTOpt
+        elif job.method in ("dgql", "sac"):
+            entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id, folder)
+            env_id, env_kwargs = preset.replay_id, {**entry.get("env_kwargs", {}), "demos": str(demos)}
+            algo_cls = QTOpt if job.method == "dgql" else SAC
+        else:
+            algo = {"qtopt": "qtopt", "cql": "cql_qtopt", "awac": "awac"}[job.method]
+            entry = hyperparams(preset, algo, preset.plain_id, folder)
+            if job.method != "qtopt":
+                entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id, "demo_env_kwargs": observation}
+            env_id, env_kwargs = preset.plain_id, dict(observation)
+            if job.condition == "scenes100":
+                env_id, env_kwargs = preset.replay_id, {"demos": str(demos), "curriculum_stage": 0, **observation}
+            baselines: dict[str, type[OffPolicyAlgorithm]] = {"qtopt": QTOpt, "cql": CQLQTOpt, "awac": AWAC}
+            algo_cls = baselines[job.method]
+        checkpoint = JobCheckpoint(checkpoint_folder(out, job), {
+            "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
+            "true_start_scenes": seeds,
+        })  # fmt: skip
+        latest = checkpoint.latest() if checkpoint_every > 0 else None
+        resumed = None if latest is None else latest[1]
+        if resumed is not None:
+            resumes = [*resumed["resumes"], {key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
+            cpu_start -= resumed["cpu_s"]  # CPU and wall time count over all the job's sittings
+            start -= resumed["wall_s"]
+        # A resumed job's envs and random streams start from new seeds: its training scenes do not repeat.
+        env_seed = job.seed + RESUME_SEED_STRIDE * len(resumes)
+        env = make_vec_env(env_id, n_envs=1, seed=env_seed, env_kwargs=env_kwargs)
+        normalize = normalize_kwargs(entry)
+        if latest is not None:
+            model, env = JobCheckpoint.restore(latest[0], latest[1], algo_cls, env, preset.device, env_seed)
+        else:
+            if normalize is not None:  # rl_zoo3's `normalize` key; true-start evaluations use its statistics
+                env = VecNormalize(env, **normalize)
+            kwargs = model_kwargs(entry, drop=("demos",), n_actions=int(np.prod(env.action_space.shape or ())))
+            if "demos" in entry:
+                kwargs["demos"] = entry["demos"]
+            model = algo_cls(entry["policy"], env, seed=job.seed, device=preset.device, **kwargs)
+        offline_steps = offline_steps or int(entry.get("offline_steps", 0))
+        callbacks = build_callbacks(entry)
+        curricula = [c for c in callbacks if isinstance(c, CurriculumCallback)]
+        curriculum = curricula[0] if curricula else None
+
+        def extra_state() -> dict[str, Any]:
+            return {"env_steps": recorder.env_steps(), "cpu_s": round(time.process_time() - cpu_start, 1),
+                    "wall_s": round(time.perf_counter() - start, 1), "resumes": resumes}  # fmt: skip
+
+        recorder = JobRecorder(preset.budget, preset.true_start_every, eval_env, seeds, curriculum, bar,
+                               checkpoint, checkpoint_every, resumed, extra_state)  # fmt: skip
+        # The budget caps policy steps too, so exploration schedules run over the budget (a resumed job
+        # learns the rest of it, its schedules where they were).
+        model.learn(preset.budget - model.num_timesteps, callback=CallbackList([*callbacks, recorder]),
+                    reset_num_timesteps=resumed is None)  # fmt: skip
+        if recorder.curve[-1][0] != recorder.env_steps():
+            recorder.evaluate()
+        curve, success, true_start_steps = recorder.curve, recorder.curve[-1][1], recorder.true_start_steps
+        policy_steps, replay_steps, eval_steps = model.num_timesteps, recorder.replay_steps(), recorder.eval_steps()
+        env_steps = policy_steps + replay_steps + eval_steps
+        stage_curve = [] if curriculum is None else [
+            [r.timesteps + r.replay_steps + r.eval_steps, r.evaluated_stage, r.success] for r in curriculum.history
+        ]  # fmt: skip
+        if save_models:
+            model.save(out / "models" / f"{job.name}.zip")
+            if isinstance(env, VecNormalize):
+                env.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
+        env.close()
+        if job.method == "guide":
+            guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
+            guide_statistics.unlink(missing_ok=True)
+    bar.close()
+    eval_env.close()
+    result = {
+        "method": job.method, "condition": job.condition, "demos": 0 if job.method == "qtopt" else num_demos,
+        "seed": job.seed, "env_steps": env_steps, "policy_steps": policy_steps, "replay_steps": replay_steps,
+        "eval_steps": eval_steps, "final_success": success, "curve": curve,
+        "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
+        "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
+        "cpu_s": round(time.process_time() - cpu_start, 1),
+        "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder), "version": RESULT_VERSION,
+    }  # fmt: skip
+    if scene_seeds is not None:  # not the held-out scenes: say which
+        result["true_start_scenes"] = [seeds[0], len(seeds)]
+    if resumes:  # [{policy_steps, env_steps, cpu_s}] of each checkpoint the job resumed from
+        result["resumes"] = resumes
+    write_json_atomically(out / "jobs" / f"{job.name}.json", result)
+    if job.method != "bc":
+        checkpoint.remove()
+    return result
