@@ -16,6 +16,7 @@ from dgql_sb3.experiments.grasping.presets import (
     CONDITIONS,
     DEMO_FILES,
     METHODS,
+    PRESET_OUT,
     PRESETS,
     Job,
     held_out_seeds,
@@ -65,9 +66,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     defaults = Args()
     parser.add_argument(
         "--preset",
-        choices=("cpu", "paper"),
+        choices=("cpu", "pixels", "paper"),
         default=defaults.preset,
         help="cpu: state ids, MLP heads, 400,000 env steps per job (~1 CPU-hour per RL job); "
+        "pixels: the 64 px camera ids with the recommended pixel entries, DGQL, QT-Opt, AWAC and BC at 100 demos "
+        "and DGQL at 1,000, 400,000 env steps per job, writes docs/grasping/pixels; "
         "paper: image ids, CNN heads, 500,000 env steps per job",
     )
     parser.add_argument("--quick", action="store_true", help="tiny budgets and nets, for tests (needs --out)")
@@ -109,7 +112,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "--out",
         type=Path,
         default=None,
-        help="output folder (default docs/grasping, docs/grasping/paper for --preset paper)",
+        help="output folder (default docs/grasping; docs/grasping/pixels, docs/grasping/paper for those presets)",
     )
     parser.add_argument(
         "--progress",
@@ -197,13 +200,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     preset = PRESETS["quick" if args.quick else args.preset]
     if args.budget is not None:
         preset = dataclasses.replace(preset, budget=args.budget)
-    out = args.out or Path("docs/grasping" if preset.name == "cpu" else "docs/grasping/paper")
+    out = args.out or PRESET_OUT[preset.name]
     conditions = preset.conditions if args.conditions is None else args.conditions
     unknown = [c for c in conditions if c not in preset.conditions]
     if unknown:
         raise SystemExit(f"preset {preset.name} has no condition {unknown}; its conditions: {preset.conditions}")
     seeds = args.seeds if args.seed_list is None else args.seed_list
-    jobs = [] if args.report_only else suite_jobs(args.methods, conditions, seeds)
+    jobs = [] if args.report_only else suite_jobs(args.methods, conditions, seeds, preset.suite)
     cache = out / "jobs" / ".demos"
     recorded = [record_missing_demo_set(c, cache) for c in sorted({job.condition for job in jobs})
                 if not is_shipped(DEMO_FILES[c])]  # fmt: skip

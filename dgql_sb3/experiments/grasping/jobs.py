@@ -27,7 +27,8 @@ from tqdm import tqdm
 import dgql_envs
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
 from dgql_sb3.callbacks import CurriculumCallback, CurriculumRecord
-from dgql_sb3.experiments.bingrasp_run import build_callbacks, true_start_success, write_json_atomically
+from dgql_sb3.evaluation import FINAL_EVAL_SEED_START, final_evaluation, true_start_success
+from dgql_sb3.experiments.bingrasp_run import build_callbacks, write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, RESUME_SEED_STRIDE, JobCheckpoint
 from dgql_sb3.experiments.grasping.presets import (
     Job,
@@ -166,6 +167,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
 
+    The job ends with a final evaluation of its last policy on ``preset.final_eval_scenes`` held-out
+    scenes (:func:`dgql_sb3.evaluation.final_evaluation`, seeds from 3,000,000), stored as ``"final_eval"``.
+
     With ``save_models``, the final model also goes to ``out/models/<job>.zip`` (its VecNormalize
     statistics beside it as ``<job>.vecnormalize.pkl``): the policy the last true-start check measured.
     ``folder`` holds the YAML files to read, ``scene_seeds`` the true-start scenes instead of the
@@ -289,12 +293,19 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         if job.method == "guide":
             guide_path.unlink()  # the guide lived only for this job (its curriculum envs load it)
             guide_statistics.unlink(missing_ok=True)
+    # The headline number: the last policy on many more held-out scenes than a check (dgql_sb3.evaluation).
+    # Tuning jobs (scene_seeds given) stay on their validation scenes.
+    final = final_evaluation(
+        bc if job.method == "bc" else model, eval_env, preset.final_eval_scenes,
+        FINAL_EVAL_SEED_START if scene_seeds is None else seeds[0],
+        demo_seeds=[d.reset_seed for d in dgql_envs.load_demos(demos).demos],
+    )  # fmt: skip
     bar.close()
     eval_env.close()
     result = {
         "method": job.method, "condition": job.condition, "demos": 0 if job.method == "qtopt" else num_demos,
         "seed": job.seed, "env_steps": env_steps, "policy_steps": policy_steps, "replay_steps": replay_steps,
-        "eval_steps": eval_steps, "final_success": success, "curve": curve,
+        "eval_steps": eval_steps, "final_success": success, "final_eval": final.record(), "curve": curve,
         "offline_gradient_steps": offline_steps, "true_start_eval_steps": true_start_steps,
         "stage_curve": stage_curve, "wall_s": round(time.perf_counter() - start, 1),
         "cpu_s": round(time.process_time() - cpu_start, 1),

@@ -16,6 +16,7 @@ from typing import Any
 
 import dgql_envs
 from dgql_envs.wrappers import CURRICULUM_KWARGS
+from dgql_sb3.evaluation import FINAL_EVAL_SCENES
 from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, read_hyperparams
 
@@ -32,6 +33,12 @@ SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("demos200", FIGURE5_METHODS),
     ("demos2000", FIGURE5_METHODS),
     ("demos20000", FIGURE5_METHODS),
+)
+#: The pixel suite (issue 41): does DGQL learn from the camera? DGQL first, then QT-Opt, AWAC and BC at
+#: 100 demos; DGQL at 1,000 demos.
+PIXEL_SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("demos100", ("dgql", "qtopt", "awac", "bc")),
+    ("demos1000", ("dgql",)),
 )
 #: Scripted-expert demo sets from scene seeds 0, 1, 2, ...: each is a prefix of the larger ones.
 DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz",
@@ -60,12 +67,21 @@ class Preset:
     curriculum_eval_episodes: int | None = None
     #: The conditions the preset runs (the 20,000-demo set is recorded on demand: the paper preset only).
     conditions: tuple[str, ...] = tuple(c for c in CONDITIONS if c != "demos20000")
+    #: Which methods run in which condition, in order.
+    suite: tuple[tuple[str, tuple[str, ...]], ...] = SUITE
+    #: Held-out scenes of the final evaluation every job ends with (:mod:`dgql_sb3.evaluation`).
+    final_eval_scenes: int = FINAL_EVAL_SCENES
 
 
 PRESETS = {
     # State observations; DGQL needs ~400k env steps here (docs/grasping/README.md: sizing, CPU-hours).
     "cpu": Preset("cpu", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400_000,
                   true_start_every=5_000, true_start_episodes=20),
+    # Images from the 64 px camera at a CPU-affordable scale (issue 41): the recommended pixel entries of
+    # hyperparams/*.yml, DGQL, QT-Opt, AWAC and BC at 100 demos, DGQL at 1,000; device "auto" (a GPU if any).
+    "pixels": Preset("pixels", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=400_000,
+                     true_start_every=10_000, true_start_episodes=20, device="auto",
+                     conditions=("demos100", "demos1000"), suite=PIXEL_SUITE),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
     "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
                     true_start_every=20_000, true_start_episodes=50, device="auto", conditions=CONDITIONS),
@@ -73,8 +89,11 @@ PRESETS = {
     "quick": Preset("quick", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400,
                     true_start_every=200, true_start_episodes=1, demo_limit=4, net_arch=(8,), batch_size=16,
                     learning_starts=40, buffer_size=2_000, offline_steps=10, curriculum_eval_freq=10,
-                    curriculum_eval_episodes=1),
+                    curriculum_eval_episodes=1, final_eval_scenes=2),
 }  # fmt: skip
+#: Where each preset's suite writes by default.
+PRESET_OUT = {"cpu": Path("docs/grasping"), "pixels": Path("docs/grasping/pixels"),
+              "paper": Path("docs/grasping/paper")}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -88,14 +107,15 @@ class Job:
         return f"{self.method}__{self.condition}__seed{self.seed}"
 
 
-def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int | Iterable[int]) -> list[Job]:
+def suite_jobs(methods: Iterable[str], conditions: Iterable[str], seeds: int | Iterable[int],
+               suite: tuple[tuple[str, tuple[str, ...]], ...] = SUITE) -> list[Job]:  # fmt: skip
     """The jobs of a suite, in the order they run (every seed of a block before the next block).
 
-    ``seeds``: a count N (seeds 0..N-1) or the seeds themselves.
+    ``seeds``: a count N (seeds 0..N-1) or the seeds themselves; ``suite``: a preset's blocks.
     """
     methods, conditions = set(methods), set(conditions)
     seed_list = sorted(range(seeds) if isinstance(seeds, int) else set(seeds))
-    return [Job(method, condition, seed) for condition, block in SUITE if condition in conditions
+    return [Job(method, condition, seed) for condition, block in suite if condition in conditions
             for seed in seed_list for method in block if method in methods]  # fmt: skip
 
 
@@ -219,3 +239,23 @@ def observation_kwargs(preset: Preset, folder: Path = HYPERPARAMS_DIR) -> dict[s
 def preset_record(preset: Preset) -> dict[str, Any]:
     """The preset as it reads back from a job file (JSON: tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
+
+
+def preset_matches(recorded: dict[str, Any], preset: Preset) -> bool:
+    """Whether a job file's recorded preset is ``preset``.
+
+    A field the preset gained after the file was written (absent from ``recorded``) matches when the
+    preset holds that field's default: the job ran as the default says (e.g. the ``cpu`` suite's jobs
+    from before ``suite`` and ``final_eval_scenes`` existed).
+    """
+    current = preset_record(preset)
+    defaults = {f.name: f.default for f in dataclasses.fields(Preset) if f.default is not dataclasses.MISSING}
+    if any(key not in current for key in recorded):
+        return False
+    for key, value in current.items():
+        if key in recorded:
+            if recorded[key] != value:
+                return False
+        elif key not in defaults or json.loads(json.dumps(defaults[key])) != value:
+            return False
+    return True

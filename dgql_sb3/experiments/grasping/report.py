@@ -13,14 +13,15 @@ from typing import Any
 
 import numpy as np
 
+from dgql_sb3.evaluation import FINAL_EVAL_SEED_START, FinalEval, mean_over_seeds
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 from dgql_sb3.experiments.grasping.presets import (
     CONDITIONS,
     FIGURE5_METHODS,
     METHODS,
-    SUITE,
     Job,
     Preset,
+    preset_matches,
     preset_record,
 )
 
@@ -74,7 +75,9 @@ def load_job_result(path: Path, preset: Preset | None = None) -> dict[str, Any]:
         raise ValueError(f"{path}: env_steps is not policy + replay + eval steps")
     if not result["curve"] or any(len(point) != 2 or not 0 <= point[1] <= 1 for point in result["curve"]):
         raise ValueError(f"{path}: curve must be a non-empty list of [env_steps, success in [0, 1]]")
-    if preset is not None and result["preset"] != preset_record(preset):
+    if "final_eval" in result:
+        FinalEval.from_record(result["final_eval"], where=f"{path}: final_eval")
+    if preset is not None and not preset_matches(result["preset"], preset):
         raise ValueError(
             f"{path} was made with preset {result['preset']}, not {preset_record(preset)}; "
             "use another --out for another preset or budget (or delete the file)"
@@ -97,18 +100,22 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
     write_json_atomically(out / "grasping.json", {"preset": preset_record(preset), "runs": runs})
     lines = [
         f"# Grasping comparison (preset {preset.name}, budget {preset.budget:,} env steps per job)", "",
-        "True-start success on held-out scenes (seeds from 1,000,000) at the end of the budget, mean and std "
-        f"over seeds, and the mean of each seed's last {LAST_CHECKS} true-start evaluations (every "
-        f"{preset.true_start_every:,} env steps, {preset.true_start_episodes} scenes each: one evaluation's "
-        "standard error is up to 0.5 / sqrt(scenes)); env steps = policy + replayed (or guide) + "
-        "curriculum-evaluation steps; first env step "
-        "count with true-start success >= 0.8 (median over the seeds that reached it). Built from "
-        "`jobs/*.json` by `python -m dgql_sb3.experiments.grasping --report-only`.", "",
-        f"| method | condition | demos | seeds | success (mean ± std) | last {LAST_CHECKS} checks (mean ± std) | "
-        "env steps to >= 0.8 | env steps | policy | replayed | curriculum eval | offline grad steps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"**Final evaluation** (the headline): each job's last policy, greedy from the true start on "
+        f"{preset.final_eval_scenes} held-out scenes (seeds from {FINAL_EVAL_SEED_START:,}, used by nothing else), "
+        "mean ± std over seeds, and in brackets the standard error of that mean from the scenes "
+        "(`python -m dgql_sb3.experiments.final_eval` re-evaluates saved models). The 20-scene checks "
+        f"(seeds from 1,000,000, every {preset.true_start_every:,} env steps, {preset.true_start_episodes} scenes: "
+        "one check's standard error is up to 0.5 / sqrt(scenes)) give the curves, the end-of-budget check "
+        f"and the mean of each seed's last {LAST_CHECKS} checks. Env steps = policy + replayed (or guide) + "
+        "curriculum-evaluation steps; first env step count with a check >= 0.8 (median over the seeds "
+        "that reached it). Built from `jobs/*.json` by `python -m dgql_sb3.experiments.grasping --report-only`.", "",
+        f"| method | condition | demos | seeds | final eval (mean ± std, se) | last check | "
+        f"last {LAST_CHECKS} checks | env steps to >= 0.8 | env steps | policy | replayed | curriculum eval | "
+        "offline grad steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
-    for condition, block in SUITE:
+    no_final_eval = []
+    for condition, block in preset.suite:
         for method in block:
             group = [r for r in runs if r["method"] == method and r["condition"] == condition]
             if not group:
@@ -121,15 +128,26 @@ def write_report(out: Path, preset: Preset) -> list[dict[str, Any]]:
             def mean(key: str, rows: list[dict[str, Any]] = group) -> str:
                 return f"{np.mean([r[key] for r in rows]):,.0f}"
 
+            evaluated = [FinalEval.from_record(r["final_eval"]) for r in group if "final_eval" in r]
+            no_final_eval += [f"{method}__{condition}__seed{r['seed']}" for r in group if "final_eval" not in r]
+            headline = "-"
+            if evaluated:
+                success, spread, stderr = mean_over_seeds(evaluated)
+                headline = f"**{success:.2f}** ± {spread:.2f} ({stderr:.3f})"
+                if len(evaluated) < len(group):
+                    headline += f", {len(evaluated)} of {len(group)} seeds"
             lines.append(
-                f"| {method} | {condition} | {group[0]['demos']} | {len(group)} | "
+                f"| {method} | {condition} | {group[0]['demos']} | {len(group)} | {headline} | "
                 f"{np.mean(finals):.2f} ± {np.std(finals):.2f} | {np.mean(lasts):.2f} ± {np.std(lasts):.2f} | "
                 f"{to_target} | {mean('env_steps')} | "
                 f"{mean('policy_steps')} | {mean('replay_steps')} | {mean('eval_steps')} | "
                 f"{mean('offline_gradient_steps')} |"
             )
     finished = {(r["method"], r["condition"]) for r in runs}
-    missing = [f"{method} ({condition})" for condition, block in SUITE if condition in preset.conditions
+    if no_final_eval:
+        lines += ["", "Without a final evaluation yet (`python -m dgql_sb3.experiments.final_eval` adds it "
+                  f"from a saved model): {', '.join(no_final_eval)}."]
+    missing = [f"{method} ({condition})" for condition, block in preset.suite if condition in preset.conditions
                for method in block if (method, condition) not in finished]  # fmt: skip
     if missing:  # a partial suite says what it lacks instead of leaving rows out silently
         lines += ["", f"Not run yet (no job file under `jobs/`): {', '.join(missing)}."]

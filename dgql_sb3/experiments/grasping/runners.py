@@ -1,65 +1,48 @@
-"""Where the jobs run: a local pool of spawned processes, or Ray tasks on a cluster.
+"""Where the jobs run: local spawned processes (one per job, :mod:`dgql_sb3.experiments.pool`), or Ray tasks.
 
-A local worker ends itself when the suite that started it is gone (:func:`exit_when_orphaned`).
+A local worker ends itself when the suite that started it is gone (:func:`exit_when_orphaned`); a
+killed worker ends only its job, which is retried once from its checkpoint.
 """
 
 from __future__ import annotations
 
-import os
-import threading
-import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
-
-import torch as th
 
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY
 from dgql_sb3.experiments.grasping.jobs import run_job
 from dgql_sb3.experiments.grasping.presets import Job, Preset
+from dgql_sb3.experiments.pool import exit_when_orphaned, run_in_processes
+
+__all__ = ["exit_when_orphaned", "run_local", "run_ray"]
 
 
-def exit_when_orphaned(parent: int, poll_s: float = 2.0) -> None:
-    """End this process once ``parent`` (the suite that started it) is gone.
-
-    A worker of a killed suite would otherwise finish its job and write its file, beside the rerun
-    of the same job. A worker whose suite died before it started (its parent is already another
-    process) ends at once.
-    """
-    if os.getppid() != parent:
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-when-orphaned", daemon=True).start()
-
-
-def _worker_init(parent: int) -> None:
-    th.set_num_threads(1)
-    os.environ["OMP_NUM_THREADS"] = "1"
-    exit_when_orphaned(parent)
+def _run_job_in_worker(job_and_kwargs: tuple[Job, dict[str, Any]], slot: int) -> dict[str, Any]:
+    job, kwargs = job_and_kwargs
+    position = slot if kwargs.pop("progress") else None
+    return run_job(job, bar_position=position, **kwargs)
 
 
 def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress: bool,
               on_done: Callable[[Job, BaseException | None], None], save_models: bool = False,
               **job_kwargs: Any) -> None:  # fmt: skip
-    """The jobs in ``workers`` spawned processes; a job that raises is reported and the rest go on.
+    """The jobs in spawned processes, ``workers`` at a time (:func:`dgql_sb3.experiments.pool.run_in_processes`).
 
-    ``job_kwargs`` go to every :func:`run_job` (``folder``, ``scene_seeds``).
+    A job that raises is reported and the rest go on; a job whose worker is killed (a signal: OOM,
+    segfault) is started once more and resumes from its newest checkpoint, the other jobs untouched;
+    stopping the suite stops its workers. ``job_kwargs`` go to every :func:`run_job` (``folder``,
+    ``scene_seeds``, ``checkpoint_every``).
     """
-    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                               initargs=(os.getpid(),))  # fmt: skip
-    with pool:
-        futures = {pool.submit(run_job, job, preset, out, (i % workers) + 1 if progress else None, save_models,
-                               **job_kwargs): job for i, job in enumerate(jobs)}  # fmt: skip
-        for future in as_completed(futures):
-            on_done(futures[future], future.exception())
+    tasks = [(job, {"preset": preset, "out": out, "save_models": save_models, "progress": progress, **job_kwargs})
+             for job in jobs]  # fmt: skip
+
+    def retry(task: tuple[Job, dict[str, Any]], why: str) -> None:
+        print(f"{task[0].name}: {why}; starting it again (it resumes from its newest checkpoint)", flush=True)
+
+    run_in_processes(tasks, _run_job_in_worker, workers, lambda task, _result, error: on_done(task[0], error),
+                     retries=1, on_retry=retry)  # fmt: skip
 
 
 def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
