@@ -44,8 +44,8 @@ def _run(tmp_path, behaviours, workers=2, retries=1):
 
 
 def test_a_killed_worker_ends_only_its_job_and_is_retried_once(tmp_path):
-    done, retried = _run(tmp_path, ["slow-ok", "die-once", "ok", "die-always"])
-    assert set(done) == {"job0", "job1", "job2", "job3"}
+    done, retried = _run(tmp_path, ["slow-ok", "die-once", "ok", "die-always", "raise"])
+    assert set(done) == {"job0", "job1", "job2", "job3", "job4"}
     # The job running beside the killed ones went on in the same process, once.
     assert done["job0"][1] is None and done["job0"][0]["attempt"] == 0
     assert len(list(tmp_path.glob("job0.*"))) == 1
@@ -56,14 +56,10 @@ def test_a_killed_worker_ends_only_its_job_and_is_retried_once(tmp_path):
     assert [name for name, _ in retried] == ["job1", "job3"]
     assert all("killed by signal SIGKILL" in why for _, why in retried)
     assert {done[n][0]["slot"] for n in ("job0", "job1", "job2")} <= {1, 2}
-
-
-def test_a_job_that_raises_is_reported_with_its_traceback_and_not_retried(tmp_path):
-    done, retried = _run(tmp_path, ["raise", "ok"], workers=1)
-    result, error = done["job0"]
-    assert result is None and isinstance(error, JobFailed) and "ValueError: job0 cannot run" in str(error)
-    assert retried == [] and len(list(tmp_path.glob("job0.*"))) == 1
-    assert done["job1"][1] is None
+    # A job that raises is reported with its traceback and not retried (it would raise again).
+    result, error = done["job4"]
+    assert result is None and isinstance(error, JobFailed) and "ValueError: job4 cannot run" in str(error)
+    assert len(list(tmp_path.glob("job4.*"))) == 1
 
 
 def test_without_retries_a_dead_job_fails_at_once(tmp_path):
@@ -117,3 +113,32 @@ def sleeper(job: tuple[str, str], slot: int) -> None:
     (folder / f"{job[1]}.pid").write_text(str(os.getpid()))
     time.sleep(120)
     (folder / f"{job[1]}.done").write_text("")
+
+
+@pytest.mark.robot
+def test_a_suite_job_whose_worker_is_killed_resumes_from_its_checkpoint(tmp_path):
+    """The real suite: SIGKILL the worker of a running job; the driver starts it again, and it resumes."""
+    out = tmp_path / "suite"
+    command = [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--out", str(out), "--methods",
+               "dgql", "--conditions", "demos100", "--seed-list", "0", "--workers", "1", "--checkpoint-every", "100",
+               "--no-progress"]  # fmt: skip
+    driver = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env={**os.environ, "MUJOCO_GL": "egl"})  # fmt: skip
+    checkpoints = out / "jobs" / ".checkpoints" / "dgql__demos100__seed0"
+    deadline = time.monotonic() + 300
+    while not (checkpoints.is_dir() and any(checkpoints.iterdir())) and time.monotonic() < deadline:
+        assert driver.poll() is None, driver.stdout.read() if driver.stdout else ""
+        time.sleep(0.1)
+    children = subprocess.run(["pgrep", "-P", str(driver.pid)], capture_output=True, text=True).stdout.split()
+    workers = [int(pid) for pid in children if "resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_text()]
+    assert len(workers) == 1, children
+    os.kill(workers[0], signal.SIGKILL)
+    output, _ = driver.communicate(timeout=600)
+    assert driver.returncode == 0, output
+    assert "killed by signal SIGKILL" in output and "starting it again" in output
+    import json
+
+    result = json.loads((out / "jobs" / "dgql__demos100__seed0.json").read_text())
+    assert len(result["resumes"]) == 1 and result["resumes"][0]["env_steps"] >= 100
+    assert result["env_steps"] >= 400 and result["final_eval"]["scenes"] == 2
+    assert not checkpoints.exists()  # a finished job leaves no checkpoint
