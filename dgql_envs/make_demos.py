@@ -105,7 +105,7 @@ def _execution_noise(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     return noise if noise.active else None
 
 
-def _remove_chunks(folder: Path) -> None:
+def remove_chunks(folder: Path) -> None:
     """Delete a finished recording's chunk files and their folder (nothing else is touched)."""
     for chunk in folder.glob("chunk_*.npz"):
         chunk.unlink()
@@ -187,7 +187,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                    chunk_dir=chunks, chunk_size=max(args.chunk_size, 1))  # fmt: skip
         path = save_demos(demo_set, out)
         if chunks is not None:
-            _remove_chunks(chunks)
+            remove_chunks(chunks)
         tried = demo_set.extras["scenes_tried"]
         print(f"{demo_set.env_id}: wrote {len(demo_set)} demos to {path} ({tried} scenes tried)")
     if args.kind == "gridworld":
