@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.torch_layers import NatureCNN
 
 import dgql_envs  # noqa: F401
 from dgql_sb3.qtopt import QTOpt
@@ -67,9 +68,11 @@ def test_save_load_predicts_identically(tmp_path: Path) -> None:
 
 
 def test_cnn_policy_computes_image_features_once_per_state() -> None:
+    """SB3's NatureCNN (CnnPolicy's default is PixelEncoder: tests/test_pixels.py)."""
     model = QTOpt(
         "CnnPolicy", gym.make(IMAGE_ENV_ID), seed=0, learning_starts=20, batch_size=8, buffer_size=500,
-        policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(features_dim=16)),
+        policy_kwargs=dict(net_arch=[8], features_extractor_class=NatureCNN,
+                           features_extractor_kwargs=dict(features_dim=16)),
     )  # fmt: skip
     model.learn(60)
     calls: list[int] = []

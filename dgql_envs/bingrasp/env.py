@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -64,6 +66,24 @@ _SHAPES = ("box", "cylinder", "ball")
 #: Features ``object_centric=True`` appends: relative position, quaternion, shape one-hot, size.
 OBJECT_CENTRIC_SIZE = 3 + 4 + len(_SHAPES) + 3
 _RENDER_DETAILS = ("collision", "visual")
+
+
+#: Envs holding a GL renderer now, closed by an exit hook (see :func:`_close_renderers_at_exit`).
+_ENVS_WITH_RENDERERS: weakref.WeakSet[BinGraspEnv] = weakref.WeakSet()
+_exit_hook_registered = False
+
+
+def _close_renderers_at_exit() -> None:
+    """Free every live env's GL contexts while EGL is still up.
+
+    mujoco's EGL backend registers ``eglTerminate`` at exit when it makes its first context; a
+    renderer freed after that (by garbage collection at interpreter exit, when the user did not
+    close the env) fails in ``eglDestroyContext`` with ``EGL_NOT_INITIALIZED`` and prints a
+    traceback. This hook is registered after the first renderer is made, so it runs first
+    (``atexit`` runs its hooks last-in, first-out).
+    """
+    for env in list(_ENVS_WITH_RENDERERS):
+        env.close_renderers()
 
 
 def yaw_rotation(yaw: float) -> np.ndarray:
@@ -344,10 +364,15 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         return None
 
     def close(self) -> None:
+        self.close_renderers()
+        super().close()
+
+    def close_renderers(self) -> None:
+        """Free the GL renderers (made again on the next frame); ``close()`` calls it."""
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
-        super().close()
+        _ENVS_WITH_RENDERERS.discard(self)
 
     # -- replay protocol (see dgql_envs.wrappers) -------------------------------------------------
     def reset_scene(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
@@ -551,6 +576,11 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         if renderer is None:
             # Made on first use, so that an env built in a parent process holds no GL context.
             renderer = self._renderers[size] = mujoco.Renderer(self._model, size, size)
+            global _exit_hook_registered
+            if not _exit_hook_registered:  # after mujoco's eglTerminate hook, so it runs before it
+                atexit.register(_close_renderers_at_exit)
+                _exit_hook_registered = True
+            _ENVS_WITH_RENDERERS.add(self)
         renderer.update_scene(self._data, camera=CAMERA_NAME, scene_option=self._scene_option)
         return renderer.render()
 

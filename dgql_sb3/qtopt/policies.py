@@ -8,6 +8,10 @@ only the actions go through the head ``num_samples`` times.
 
 Actions inside the policy are scaled to ``[-1, 1]`` (``squash_output=True``); ``predict`` returns
 them in the env's units, as for SB3's SAC/TD3.
+
+``CnnPolicy`` (and ``MultiInputPolicy`` for an image with vectors beside it) use
+:class:`~dgql_sb3.qtopt.encoders.PixelEncoder`, a conv encoder sized for 64 px images on a CPU;
+``features_extractor_class=NatureCNN`` gives SB3's Atari encoder instead.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from dgql_sb3.cem import (
     cem_maximize,
     validate_cem_settings,
 )
+from dgql_sb3.qtopt.encoders import PixelEncoder, has_image
 
 
 class StateActionHead(nn.Module):
@@ -116,6 +121,9 @@ class ContinuousQNetwork(BaseModel):
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
         """State features ``(B, F)`` (preprocessing included)."""
+        if self.normalize_images and isinstance(self.features_extractor, PixelEncoder):
+            # It takes the uint8 frames and scales its first layer's weights instead (one pass fewer).
+            return self.features_extractor(obs)
         return self.extract_features(obs, self.features_extractor)
 
     def state_parts(self, features: th.Tensor) -> list[th.Tensor]:
@@ -141,8 +149,9 @@ class QTOptPolicy(BasePolicy):
         observation_space: the observation space.
         action_space: a ``Box`` action space.
         lr_schedule: learning rate schedule (its value at 1 is the initial rate).
-        net_arch: hidden layers of each Q head (default ``[256, 256]``; ``[]`` after a ``NatureCNN``
-            means one linear layer on the CNN features and the action).
+        net_arch: hidden layers of each Q head (default ``[256, 256]``; ``[256]`` after a
+            :class:`~dgql_sb3.qtopt.encoders.PixelEncoder`; ``[]`` after a ``NatureCNN`` means one linear
+            layer on the CNN features and the action).
         activation_fn: activation of the heads.
         features_extractor_class: features extractor (``FlattenExtractor``, ``NatureCNN``, ...).
         features_extractor_kwargs: its kwargs.
@@ -186,6 +195,11 @@ class QTOptPolicy(BasePolicy):
         if n_critics < 1:
             raise ValueError(f"n_critics must be >= 1, got {n_critics}")
         validate_cem_settings(cem_samples, cem_elites, cem_iterations)
+        if features_extractor_class is FlattenExtractor and has_image(observation_space):
+            raise ValueError(
+                f"MlpPolicy would flatten the image observations {observation_space} into an MLP's input; use "
+                "CnnPolicy for image ids (e.g. DGQL/BinGrasp-v0) and MlpPolicy for state ids (DGQL/BinGraspState-v0)"
+            )
         super().__init__(
             observation_space,
             action_space,
@@ -197,7 +211,12 @@ class QTOptPolicy(BasePolicy):
             squash_output=True,
         )
         if net_arch is None:
-            net_arch = [] if features_extractor_class == NatureCNN else [256, 256]
+            if features_extractor_class == NatureCNN:
+                net_arch = []
+            elif features_extractor_class == PixelEncoder:
+                net_arch = [256]
+            else:
+                net_arch = [256, 256]
         self.net_arch = net_arch
         self.activation_fn = activation_fn
         self.n_critics = n_critics
@@ -292,7 +311,7 @@ MlpPolicy = QTOptPolicy
 
 
 class CnnPolicy(QTOptPolicy):
-    """:class:`QTOptPolicy` with a ``NatureCNN`` features extractor, for image observations."""
+    """:class:`QTOptPolicy` with a :class:`~dgql_sb3.qtopt.encoders.PixelEncoder`, for image observations."""
 
     def __init__(
         self,
@@ -301,7 +320,7 @@ class CnnPolicy(QTOptPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_class: type[BaseFeaturesExtractor] = PixelEncoder,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -320,7 +339,8 @@ class CnnPolicy(QTOptPolicy):
 
 
 class MultiInputPolicy(QTOptPolicy):
-    """:class:`QTOptPolicy` with a ``CombinedExtractor``, for ``Dict`` observations."""
+    """:class:`QTOptPolicy` for ``Dict`` observations: a ``PixelEncoder`` when one entry is an image
+    (the other entries are concatenated to its features), else SB3's ``CombinedExtractor``."""
 
     def __init__(
         self,
@@ -329,7 +349,7 @@ class MultiInputPolicy(QTOptPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -340,6 +360,8 @@ class MultiInputPolicy(QTOptPolicy):
         cem_iterations: int = DEFAULT_NUM_ITERATIONS,
         cem_seed: int = 0,
     ) -> None:
+        if features_extractor_class is None:
+            features_extractor_class = PixelEncoder if has_image(observation_space) else CombinedExtractor
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
             features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,

@@ -15,6 +15,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
+from dgql_sb3.pixel_buffer import PixelReplayBuffer
+from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, has_image, image_keys
 from dgql_sb3.qtopt.policies import CnnPolicy, ContinuousQNetwork, MlpPolicy, MultiInputPolicy, QTOptPolicy
 
 SelfQTOpt = TypeVar("SelfQTOpt", bound="QTOpt")
@@ -58,6 +60,9 @@ class QTOpt(OffPolicyAlgorithm):
             component, chosen at random, redrawn uniformly in its bounds (a single deviation such as
             "open the gripper" or "do not lift yet" while the rest stays greedy).
         loss: ``"mse"`` or ``"huber"`` TD loss.
+        augmentation_pad: image observations only: DrQ's random shifts by up to this many pixels
+            (:class:`~dgql_sb3.qtopt.encoders.RandomShiftsAug`, one shift per image, on ``s`` and
+            ``s'`` independently) in every gradient step; 0 (default) turns it off. Acting never shifts.
         max_grad_norm: gradient clipping norm.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
@@ -66,6 +71,10 @@ class QTOpt(OffPolicyAlgorithm):
         seed: random seed.
         device: torch device.
         _init_setup_model: build the networks now.
+
+    With image observations (an image ``Box`` or a ``Dict`` with one) and no ``replay_buffer_class``,
+    the replay buffer is a :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer` (``uint8`` frames,
+    about one per transition).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -101,6 +110,7 @@ class QTOpt(OffPolicyAlgorithm):
         exploration_final_eps: float = 0.1,
         exploration_mode: str = "uniform",
         loss: str = "mse",
+        augmentation_pad: int = 0,
         max_grad_norm: float = 10.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -159,14 +169,22 @@ class QTOpt(OffPolicyAlgorithm):
         self.exploration_mode = exploration_mode
         self.target_update_interval = target_update_interval
         self.loss = loss
+        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
+        self.augmentation_pad = augmentation_pad
+        if env is not None:
+            check_augmentation_pad(augmentation_pad, self.observation_space)
         self.max_grad_norm = max_grad_norm
         self.exploration_rate = 0.0
         if _init_setup_model:
             self._setup_model()
 
     def _setup_model(self) -> None:
+        if self.replay_buffer_class is None and not self.optimize_memory_usage and has_image(self.observation_space):
+            self.replay_buffer_class = PixelReplayBuffer
         super()._setup_model()
         self._create_aliases()
+        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
+        self.augment = RandomShiftsAug(pad) if pad > 0 else None
         self.batch_norm_stats = get_parameters_by_name(self.q_net, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.q_net_target, ["running_"])
         self.exploration_schedule = LinearSchedule(
@@ -191,6 +209,19 @@ class QTOpt(OffPolicyAlgorithm):
             next_q = self.q_net_target.q_from_parts(parts, best_actions).min(dim=0).values
             return (data.rewards + (1 - data.dones) * discounts * next_q[:, None]).squeeze(-1)
 
+    def augmented(self, data: ReplayBufferSamples) -> ReplayBufferSamples:
+        """``data`` with its observations and next observations shifted by :attr:`augment` (images only)."""
+        assert self.augment is not None
+        augment = self.augment
+
+        def shift(observations: Any) -> Any:
+            if isinstance(observations, dict):
+                keys = image_keys(self.observation_space)
+                return {key: augment(value) if key in keys else value for key, value in observations.items()}
+            return augment(observations)
+
+        return data._replace(observations=shift(data.observations), next_observations=shift(data.next_observations))
+
     def td_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
         """The TD loss of every head, summed over heads: ``current_q`` is ``(n_critics, B)``."""
         target = target_q.expand_as(current_q)
@@ -211,6 +242,8 @@ class QTOpt(OffPolicyAlgorithm):
         extras: dict[str, list[float]] = {}
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            if self.augment is not None:
+                data = self.augmented(data)
             target_q = self.td_target(data)
             # Features once per state; every head reads them.
             features = self.q_net.features(data.observations)
@@ -286,7 +319,7 @@ class QTOpt(OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "q_net", "q_net_target"]
+        return [*super()._excluded_save_params(), "q_net", "q_net_target", "augment"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

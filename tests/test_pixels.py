@@ -1,0 +1,244 @@
+"""QT-Opt from pixels: the encoder runs once per observation, the uint8 frame buffer, shifts, bad input, exit."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+
+import dgql_envs  # noqa: F401
+from dgql_sb3.pixel_buffer import PixelReplayBuffer
+from dgql_sb3.qtopt import QTOpt
+from dgql_sb3.qtopt.encoders import PixelEncoder, RandomShiftsAug
+
+IMAGE_ID, STATE_ID = "DGQL/BinGrasp-v0", "DGQL/BinGraspState-v0"
+TINY = dict(net_arch=[8], features_extractor_kwargs=dict(conv_layers=((4, 8, 8), (8, 3, 1)), trunk_dim=8))
+FRAME = (3, 16, 16)
+
+
+def _frames(count: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, size=(count, *FRAME), dtype=np.uint8)
+
+
+def _pixel_buffer(size: int, **kwargs) -> PixelReplayBuffer:
+    return PixelReplayBuffer(
+        size, spaces.Box(0, 255, FRAME, np.uint8), spaces.Box(-1, 1, (2,), np.float32), device="cpu", **kwargs
+    )
+
+
+# -- the buffer (pure: synthetic frames) ------------------------------------------------------------
+def test_buffer_stores_one_uint8_frame_per_transition_and_gives_next_observations_across_episode_ends() -> None:
+    """Episodes that go on, terminate and time out; every sample's next observation is the one added."""
+    frames = _frames(40)
+    buffer = _pixel_buffer(100)
+    added = []  # (obs index, next obs index, done, timeout)
+    index = 0
+    for length, ending in ((5, "terminated"), (3, "timeout"), (4, "terminated"), (6, "running")):
+        for t in range(length):
+            last = t == length - 1 and ending != "running"
+            timeout = last and ending == "timeout"
+            buffer.add(frames[index][None], frames[index + 1][None], np.zeros((1, 2)), np.ones(1), np.array([last]),
+                       [{"TimeLimit.truncated": timeout}])  # fmt: skip
+            added.append((index, index + 1, last, timeout))
+            index += 1
+        index += 1  # the next episode starts from another frame
+    assert buffer.frames.dtype == np.uint8
+    assert buffer.side_frame_count() == 1, "only the time-out's last frame is kept beside the ring"
+    rows = np.arange(len(added))
+    next_frames = buffer.next_frames(rows, np.zeros_like(rows))
+    for row, (obs, nxt, done, timeout) in enumerate(added):
+        assert np.array_equal(buffer.frames[row, 0].transpose(2, 0, 1), frames[obs])
+        expected = frames[obs] if done and not timeout else frames[nxt]  # terminated: next obs not stored
+        assert np.array_equal(next_frames[row].transpose(2, 0, 1), expected), row
+    sample = buffer.sample(64)
+    assert sample.observations.dtype == th.uint8 and sample.observations.shape == (64, *FRAME)
+    assert sample.observations.is_contiguous(memory_format=th.channels_last)
+    # time-outs bootstrap: the sampled done is 0 there, 1 at terminations
+    assert set(sample.dones.flatten().tolist()) <= {0.0, 1.0}
+
+
+def test_buffer_wraps_around_and_frees_the_frames_it_kept_beside() -> None:
+    frames = _frames(300, seed=1)
+    buffer = _pixel_buffer(16, store_terminal_frames=True)
+    for step in range(200):
+        done = step % 7 == 6
+        buffer.add(frames[step][None], frames[step + 1 + done][None], np.zeros((1, 2)), np.zeros(1), np.array([done]),
+                   [{"TimeLimit.truncated": False}])  # fmt: skip
+    assert buffer.full and buffer.size() == 16
+    assert buffer.side_frame_count() == sum(1 for step in range(184, 200) if step % 7 == 6)
+    rows = np.arange(16)
+    steps = (rows - buffer.pos) % 16 + 184  # the step each row holds
+    next_frames = buffer.next_frames(rows, np.zeros_like(rows))
+    for row, step in zip(rows, steps, strict=True):
+        done = step % 7 == 6
+        assert np.array_equal(next_frames[row].transpose(2, 0, 1), frames[step + 1 + done]), row
+
+
+def test_buffer_keeps_the_next_frame_of_transitions_added_out_of_order() -> None:
+    """Transitions that do not follow each other (demo rows, shuffled adds) keep their own next frames."""
+    frames = _frames(20, seed=2)
+    buffer = _pixel_buffer(10)
+    for obs, nxt in ((0, 1), (5, 6), (6, 7), (11, 12)):
+        buffer.add(frames[obs][None], frames[nxt][None], np.zeros((1, 2)), np.zeros(1), np.array([False]), [{}])
+    next_frames = buffer.next_frames(np.arange(4), np.zeros(4, dtype=int))
+    for row, nxt in enumerate((1, 6, 7, 12)):
+        assert np.array_equal(next_frames[row].transpose(2, 0, 1), frames[nxt])
+    assert buffer.side_frame_count() == 2
+
+
+def test_dict_observations_store_the_image_as_frames_and_the_vectors_as_sb3_does() -> None:
+    space = spaces.Dict({"image": spaces.Box(0, 255, FRAME, np.uint8), "proprio": spaces.Box(-1, 1, (2,), np.float32)})
+    buffer = PixelReplayBuffer(10, space, spaces.Box(-1, 1, (2,), np.float32), device="cpu")
+    frames = _frames(6, seed=3)
+    for step in range(5):
+        obs = {"image": frames[step][None], "proprio": np.full((1, 2), step, np.float32)}
+        nxt = {"image": frames[step + 1][None], "proprio": np.full((1, 2), step + 1, np.float32)}
+        buffer.add(obs, nxt, np.zeros((1, 2)), np.zeros(1), np.array([step == 4]), [{}])
+    sample = buffer.sample(32)
+    rows = sample.observations["proprio"][:, 0].long().numpy()
+    for i, row in enumerate(rows):
+        assert np.array_equal(sample.observations["image"][i].numpy(), frames[row])
+        if row < 4:
+            assert np.array_equal(sample.next_observations["image"][i].numpy(), frames[row + 1])
+        assert float(sample.next_observations["proprio"][i, 0]) == row + 1
+
+
+def test_a_buffer_that_cannot_fit_in_memory_is_refused_before_allocating() -> None:
+    with pytest.raises(ValueError, match="GiB of memory is available; lower buffer_size"):
+        PixelReplayBuffer(10**9, spaces.Box(0, 255, (3, 64, 64), np.uint8), spaces.Box(-1, 1, (6,)), device="cpu")
+    buffer = _pixel_buffer(1000)
+    per_transition = buffer.estimated_bytes() / 1000
+    assert buffer.frame_bytes <= per_transition < buffer.frame_bytes + 64
+    with pytest.raises(ValueError, match="image"):
+        PixelReplayBuffer(10, spaces.Box(-1, 1, (5,)), spaces.Box(-1, 1, (2,)), device="cpu")
+
+
+# -- the augmentation -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("layout", ["channels_last", "contiguous"])
+def test_random_shifts_are_whole_pixel_crops_of_the_edge_padded_image(layout: str) -> None:
+    """Both code paths (numpy slicing for channels-last CPU frames, torch indexing otherwise)."""
+    pad = 3
+    images = th.from_numpy(_frames(32, seed=4))
+    if layout == "channels_last":
+        images = images.contiguous(memory_format=th.channels_last)
+    th.manual_seed(0)
+    shifted = RandomShiftsAug(pad)(images)
+    assert shifted.shape == images.shape and shifted.dtype == th.uint8
+    padded = np.pad(images.numpy(), ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge")
+    offsets = set()
+    for i in range(len(images)):
+        matches = [
+            (dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
+            if np.array_equal(shifted[i].numpy(), padded[i, :, dy : dy + 16, dx : dx + 16])
+        ]  # fmt: skip
+        assert matches, f"image {i} is not a crop of its padded image"
+        offsets.add(matches[0])
+    assert len(offsets) > 10, "the shifts must differ between images"
+    assert RandomShiftsAug(0)(images) is images
+
+
+# -- the learner on the real env -----------------------------------------------------------------------
+@pytest.mark.robot
+def test_pixel_encoder_runs_once_per_observation_for_acting_and_for_the_targets_argmax() -> None:
+    model = QTOpt(
+        "CnnPolicy", gym.make(IMAGE_ID), seed=0, learning_starts=20, batch_size=8, buffer_size=500,
+        augmentation_pad=4, policy_kwargs=dict(TINY),
+    )  # fmt: skip
+    model.learn(60)
+    assert isinstance(model.q_net.features_extractor, PixelEncoder)
+    assert isinstance(model.replay_buffer, PixelReplayBuffer)
+    calls: dict[str, list[int]] = {"online": [], "target": []}
+    for name, net in (("online", model.q_net), ("target", model.q_net_target)):
+        net.features_extractor.register_forward_hook(
+            lambda module, inputs, output, name=name: calls[name].append(len(inputs[0]))
+        )
+    env = gym.make(IMAGE_ID)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(5)]).transpose(0, 3, 1, 2)
+    model.predict(obs, deterministic=True)
+    assert calls == {"online": [5], "target": []}, "CEM's 64 x 2 samples must reuse one encoder pass per state"
+    calls["online"].clear()
+    model.train(gradient_steps=1, batch_size=8)
+    # One pass for s' in the target (its CEM argmax and both heads read it), one for s online.
+    assert calls == {"online": [8], "target": [8]}
+
+
+@pytest.mark.robot
+def test_pixel_buffer_matches_sb3s_replay_buffer_on_a_real_rollout_with_time_outs() -> None:
+    """Every transition SB3's two-frame buffer stores, the one-frame buffer gives back (time limit 4)."""
+    model = QTOpt("CnnPolicy", gym.make(IMAGE_ID, time_limit=4), seed=1, learning_starts=10**6, buffer_size=200,
+                  policy_kwargs=dict(TINY))  # fmt: skip
+    reference = ReplayBuffer(200, model.observation_space, model.action_space, device="cpu")
+    pixel = model.replay_buffer
+    assert isinstance(pixel, PixelReplayBuffer)
+    original_add = pixel.add
+
+    def add_both(*args, **kwargs) -> None:
+        reference.add(*args, **kwargs)
+        original_add(*args, **kwargs)
+
+    pixel.add = add_both  # type: ignore[method-assign]
+    model.learn(120)
+    rows = np.arange(pixel.size())
+    envs = np.zeros_like(rows)
+    assert np.array_equal(pixel.frames[rows, 0].transpose(0, 3, 1, 2), reference.observations[rows, 0])
+    next_frames = pixel.next_frames(rows, envs).transpose(0, 3, 1, 2)
+    needed = (reference.dones[rows, 0] == 0) | (reference.timeouts[rows, 0] == 1)
+    assert reference.timeouts[rows, 0].sum() >= 3, "the rollout must contain time-outs"
+    assert np.array_equal(next_frames[needed], reference.next_observations[rows, 0][needed])
+    assert pixel.side_frame_count() == int(reference.timeouts[rows, 0].sum())
+
+
+@pytest.mark.robot
+def test_bad_pixel_input_is_refused_before_training() -> None:
+    with pytest.raises(ValueError, match="for state observations .* use MlpPolicy"):
+        QTOpt("CnnPolicy", gym.make(STATE_ID), learning_starts=10)
+    with pytest.raises(ValueError, match="use CnnPolicy for image ids"):
+        QTOpt("MlpPolicy", gym.make(IMAGE_ID), learning_starts=10)
+    image_env = gym.make(IMAGE_ID)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        QTOpt("CnnPolicy", image_env, augmentation_pad=-1, policy_kwargs=dict(TINY))
+    with pytest.raises(ValueError, match="smaller than the image"):
+        QTOpt("CnnPolicy", image_env, augmentation_pad=64, policy_kwargs=dict(TINY))
+    with pytest.raises(TypeError, match="integer"):
+        QTOpt("CnnPolicy", image_env, augmentation_pad=2.5, policy_kwargs=dict(TINY))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="the observations have none"):
+        QTOpt("MlpPolicy", gym.make(STATE_ID), augmentation_pad=4)
+    with pytest.raises(ValueError, match="lower buffer_size"):
+        QTOpt("CnnPolicy", image_env, buffer_size=10**9, policy_kwargs=dict(TINY))
+    with pytest.raises(ValueError, match="do not fit a 64x64 image"):
+        QTOpt("CnnPolicy", image_env, policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(
+            conv_layers=((4, 8, 8), (8, 16, 1)))))  # fmt: skip
+
+
+@pytest.mark.robot
+def test_image_envs_exit_without_an_egl_traceback_when_not_closed(tmp_path: Path) -> None:
+    script = textwrap.dedent(
+        """
+        import gymnasium as gym
+        import dgql_envs
+        env = gym.make("DGQL/BinGrasp-v0")
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        replay = gym.make("DGQL/BinGraspReplay-v0")
+        replay.reset(seed=0)
+        closed = gym.make("DGQL/BinGrasp-v0", image_size=32)
+        closed.reset(seed=1)
+        closed.close()
+        print("done")
+        """
+    )
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=180, env=env,
+                            cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "done"
+    assert "Traceback" not in result.stderr and "EGL" not in result.stderr, result.stderr
