@@ -46,10 +46,14 @@ def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
 
 
 class JobCheckpoint:
-    """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume."""
+    """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume.
 
-    def __init__(self, folder: Path, identity: dict[str, Any]) -> None:
-        self.folder = folder
+    ``on_save`` is called with each new checkpoint's folder once it is complete (a Ray task ships it
+    to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`).
+    """
+
+    def __init__(self, folder: Path, identity: dict[str, Any], on_save: Callable[[Path], None] | None = None) -> None:
+        self.folder, self.on_save = folder, on_save
         self.identity = json.loads(json.dumps(identity, default=str))  # as it reads back from state.json
 
     def _complete(self) -> list[Path]:
@@ -90,6 +94,8 @@ class JobCheckpoint:
                                                     **state})  # fmt: skip
         for old in self._complete()[:-1]:
             shutil.rmtree(old, ignore_errors=True)
+        if self.on_save is not None:
+            self.on_save(path)
         return path
 
     @staticmethod

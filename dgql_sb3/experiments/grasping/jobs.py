@@ -164,7 +164,8 @@ def make_bc(entry: dict[str, Any], env: gym.Env, demos: Any, seed: int, device: 
 
 def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
             folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None,
-            checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:  # fmt: skip
+            checkpoint_every: int = CHECKPOINT_EVERY,
+            on_checkpoint: Callable[[Path], None] | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
 
     The job ends with a final evaluation of its last policy on ``preset.final_eval_scenes`` held-out
@@ -178,6 +179,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     A job with env steps writes a checkpoint every ``checkpoint_every`` env steps (0: none) under
     ``out/jobs/.checkpoints/<job>/`` and, when run again after it was cut off, resumes from the newest
     one (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
+    ``on_checkpoint`` is called with each checkpoint's folder once it is written.
     """
     th.set_num_threads(1)
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -242,7 +244,7 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         checkpoint = JobCheckpoint(checkpoint_folder(out, job), {
             "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
             "true_start_scenes": seeds,
-        })  # fmt: skip
+        }, on_save=on_checkpoint)  # fmt: skip
         latest = checkpoint.latest() if checkpoint_every > 0 else None
         resumed = None if latest is None else latest[1]
         if resumed is not None:

@@ -6,13 +6,14 @@ killed worker ends only its job, which is retried once from its checkpoint.
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY
-from dgql_sb3.experiments.grasping.jobs import run_job
+from dgql_sb3.experiments.grasping.jobs import checkpoint_folder, run_job
 from dgql_sb3.experiments.grasping.presets import Job, Preset
 from dgql_sb3.experiments.pool import exit_when_orphaned, run_in_processes
 
@@ -45,14 +46,81 @@ def run_local(jobs: list[Job], preset: Preset, out: Path, workers: int, progress
                      retries=1, on_retry=retry)  # fmt: skip
 
 
+def _read_folder(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _write_checkpoint(checkpoints: Path, step: str, files: dict[str, bytes]) -> None:
+    """One checkpoint's files into ``checkpoints/<step>/``, ``state.json`` last (what makes it complete),
+    each atomically; older checkpoints are removed after it."""
+    target = checkpoints / step
+    target.mkdir(parents=True, exist_ok=True)
+    for name in sorted(files, key=lambda name: name == "state.json"):
+        tmp = target / f".{name}.tmp"
+        tmp.write_bytes(files[name])
+        tmp.replace(target / name)
+    for old in checkpoints.iterdir():
+        if old.is_dir() and old.name.isdigit() and int(old.name) < int(step):
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _latest_checkpoint(checkpoints: Path) -> tuple[str, dict[str, bytes]] | None:
+    complete = [p for p in checkpoints.iterdir() if p.name.isdigit() and (p / "state.json").is_file()] \
+        if checkpoints.is_dir() else []  # fmt: skip
+    if not complete:
+        return None
+    newest = max(complete, key=lambda p: int(p.name))
+    return newest.name, _read_folder(newest)
+
+
+class _CheckpointStore:
+    """A Ray actor on the driver's node: it writes the checkpoints that tasks send into the driver's ``out``."""
+
+    def __init__(self, out: str) -> None:
+        self.out = Path(out)
+
+    def put(self, job_name: str, step: str, files: dict[str, bytes]) -> None:
+        _write_checkpoint(self.out / "jobs" / ".checkpoints" / job_name, step, files)
+
+
+def _ray_job(job: Job, preset: Preset, node_out: Path, save_models: bool, checkpoint_every: int,
+             store: Any, shipped: tuple[str, dict[str, bytes]] | None, driver: tuple[str, Path],
+             ) -> tuple[dict[str, Any], dict[str, bytes]]:  # fmt: skip
+    """A job in a Ray task: start from the driver's checkpoint where this node has none as new, send each
+    checkpoint to the driver, and return the result with the saved model's files."""
+    import ray
+
+    on_driver_node = (ray.get_runtime_context().get_node_id(), node_out) == driver  # the driver's own disk
+    checkpoints = checkpoint_folder(node_out, job)
+    here = None if on_driver_node else _latest_checkpoint(checkpoints)
+    if shipped is not None and not on_driver_node and (here is None or int(here[0]) < int(shipped[0])):
+        _write_checkpoint(checkpoints, *shipped)
+
+    def ship(path: Path) -> None:
+        if not on_driver_node:  # the same disk as the driver's: nothing to send
+            ray.get(store.put.remote(job.name, path.name, _read_folder(path)))
+
+    result = run_job(job, preset, node_out, None, save_models, checkpoint_every=checkpoint_every,
+                     on_checkpoint=ship)  # fmt: skip
+    models = {}
+    if save_models:
+        models = {p.name: p.read_bytes() for p in sorted((node_out / "models").glob(f"{job.name}.*"))}
+    return result, models
+
+
 def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: int,
             on_done: Callable[[Job, BaseException | None], None], save_models: bool = False,
-            checkpoint_every: int = CHECKPOINT_EVERY) -> None:  # fmt: skip
-    """The jobs as Ray tasks, their files written here.
+            checkpoint_every: int = CHECKPOINT_EVERY, retries: int = 1,
+            node_out: Path | None = None) -> None:  # fmt: skip
+    """The jobs as Ray tasks; their files, checkpoints and models reach the driver's ``out``.
 
     One CPU per job, and one GPU too where the preset's device is not ``"cpu"`` and the cluster has GPUs.
-    Saved models (``save_models``) and checkpoints stay on the node that ran the job (under the same
-    ``out`` path): a job resumes from its checkpoint where it runs on that node again (or a shared disk).
+    A task on another node writes under the same ``out`` path there (``node_out``: another folder, for
+    tests) and sends every checkpoint to an actor on the driver's node, which keeps the newest in the
+    driver's ``out/jobs/.checkpoints/``. A task whose worker or node dies (not one that raises) is
+    started again ``retries`` times with the driver's newest checkpoint, so it resumes on whichever
+    node runs it; so does a job cut off with the driver, when the suite is run again. The driver
+    writes each job's result file and its saved model (``save_models``).
     """
     try:
         import ray
@@ -61,20 +129,48 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(num_cpus=workers) if address == "local" else ray.init(address=address)
+    out = out.resolve()
+    node_out = out if node_out is None else node_out.resolve()
     gpus = 1 if preset.device != "cpu" and ray.cluster_resources().get("GPU", 0) > 0 else 0
-    task = ray.remote(num_cpus=1, num_gpus=gpus)(run_job)
-    pending = {task.remote(job, preset, out.resolve(), None, save_models, checkpoint_every=checkpoint_every): job
-               for job in jobs}  # fmt: skip
+    driver_node = ray.get_runtime_context().get_node_id()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    store = ray.remote(num_cpus=0)(_CheckpointStore).options(
+        scheduling_strategy=NodeAffinitySchedulingStrategy(driver_node, soft=False)).remote(str(out))  # fmt: skip
+    # Ray's own retries would rerun a task with the arguments it first had; the driver's are newer.
+    task = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(_ray_job)
+
+    def submit(job: Job) -> Any:
+        shipped = _latest_checkpoint(checkpoint_folder(out, job))
+        return task.remote(job, preset, node_out, save_models, checkpoint_every, store, shipped, (driver_node, out))
+
+    pending = {submit(job): (job, 0) for job in jobs}
     try:
         while pending:
             (ref,), _ = ray.wait(list(pending), num_returns=1)
-            job = pending.pop(ref)
+            job, attempt = pending.pop(ref)
             try:
-                # Written again here: on a cluster the task's own file lies on the node that ran it.
-                write_json_atomically(out / "jobs" / f"{job.name}.json", ray.get(ref))
-                on_done(job, None)
-            except ray.exceptions.RayError as error:
+                result, models = ray.get(ref)
+            except ray.exceptions.RayTaskError as error:  # the job raised: it would raise again
                 on_done(job, error)
+                continue
+            except ray.exceptions.RayError as error:  # its worker or node died
+                if attempt < retries:
+                    print(f"{job.name}: its Ray task died ({type(error).__name__}); starting it again from the "
+                          "driver's newest checkpoint", flush=True)  # fmt: skip
+                    pending[submit(job)] = (job, attempt + 1)
+                else:
+                    on_done(job, error)
+                continue
+            # Written again here: on a cluster the task's own files lie on the node that ran it.
+            for name, data in models.items():
+                (out / "models").mkdir(parents=True, exist_ok=True)
+                tmp = out / "models" / f".{name}.tmp"
+                tmp.write_bytes(data)
+                tmp.replace(out / "models" / name)
+            write_json_atomically(out / "jobs" / f"{job.name}.json", result)
+            shutil.rmtree(checkpoint_folder(out, job), ignore_errors=True)
+            on_done(job, None)
     finally:
         if started_here:
             ray.shutdown()
