@@ -30,7 +30,11 @@ FINAL_EVAL_KEYS = ("scenes", "first_seed", "success", "stderr", "steps")
 
 
 class Predictor(Protocol):
-    def predict(self, observation: Any, deterministic: bool = ...) -> tuple[Any, Any]: ...
+    """Anything with SB3's ``predict`` (every algorithm of dgql and SB3)."""
+
+    def predict(
+        self, observation: Any, state: Any = ..., episode_start: Any = ..., deterministic: bool = ...
+    ) -> tuple[Any, Any]: ...
 
 
 class ObservationNormalizer(Protocol):
@@ -146,3 +150,22 @@ def final_evaluation(
     seeds = final_eval_seeds(scenes, first_seed, demo_seeds)
     successes, steps = episode_successes(model, env, seeds, normalizer)
     return FinalEval(scenes=len(seeds), first_seed=first_seed, success=float(np.mean(successes)), steps=steps)
+
+
+def mean_over_seeds(evaluations: list[FinalEval]) -> tuple[float, float, float]:
+    """Mean success over seeds, its spread (population std over seeds) and its standard error from the scenes.
+
+    The standard error is that of the mean of the seeds' binomial estimates (scene sampling only);
+    the spread over seeds is the training's variability. Both belong beside a headline number.
+
+    >>> mean_over_seeds([FinalEval(200, 0, 0.7, 1), FinalEval(200, 0, 0.8, 1)])
+    (0.75, 0.05, 0.0215)
+
+    Raises:
+        ValueError: no evaluations.
+    """
+    if not evaluations:
+        raise ValueError("mean_over_seeds needs at least one final evaluation")
+    successes = [e.success for e in evaluations]
+    stderr = math.sqrt(sum(e.stderr**2 for e in evaluations)) / len(evaluations)
+    return round(float(np.mean(successes)), 4), round(float(np.std(successes)), 4), round(stderr, 4)

@@ -29,7 +29,7 @@ class ConstantPolicy:
         self.action = action
         self.observations: list[object] = []
 
-    def predict(self, observation, deterministic=False):
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
         self.observations.append(observation)
         return np.int64(self.action), None
 
