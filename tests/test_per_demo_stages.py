@@ -296,3 +296,15 @@ def test_per_demo_stages_are_selected_from_an_rl_zoo_yaml_entry():
     (callback,) = get_callback_list(entry)
     assert isinstance(callback, CurriculumCallback) and callback.per_demo
     assert (callback.per_demo_successes, callback.per_demo_delta, callback.stage_check) == (2, 2, "training")
+
+
+def test_the_comparison_script_writes_its_table(tmp_path):
+    from dgql_sb3.experiments import per_demo_stages
+
+    runs = per_demo_stages.main(["--quick", "--demo-sets", "shipped", "--methods", "global", "per-demo",
+                                 "--out", str(tmp_path)])  # fmt: skip
+    assert [r.method for r in runs] == ["global", "per-demo"] and all(r.replay_steps[-1] > 0 for r in runs)
+    saved = json.loads((tmp_path / "per_demo_stages.json").read_text())
+    assert len(saved["runs"]) == 2 and saved["settings"]["seeds"] == 1
+    page = (tmp_path / "per_demo_stages.md").read_text()
+    assert "| DGQL/LineGrid-v0 | shipped (1: 19) | per-demo |" in page

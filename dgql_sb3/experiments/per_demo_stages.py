@@ -2,22 +2,25 @@
 
 Tabular Q-learning (:class:`dgql_sb3.QLearning`, the settings of ``hyperparams/qlearning.yml``'s
 ``...Replay-v0`` entries, as in :mod:`dgql_sb3.experiments.value_propagation`) with DGQL's
-curriculum decided from training episodes, two ways:
+curriculum decided from training episodes, three ways:
 
 - ``global``: one stage for all demos, moved back once the last ``window`` (10) training episodes
-  started at it succeed >= 0.8 (``CurriculumCallback(stage_check="training")``);
+  started at it succeed >= 0.8 (``CurriculumCallback(stage_check="training")``, the YAML's);
+- ``global-streak``: one stage, moved back after ``m`` (3) successes in a row of training episodes
+  started at it (``window=m, threshold=1``): per-demo's rule without the per-demo state, so that
+  the two rows apart tell what keeping a stage per demo adds;
 - ``per-demo``: a stage per demo, moved back after ``m`` (3) successes in a row of training
   episodes started at it; demos drawn by work left (``CurriculumCallback(per_demo=True)``).
 
-Two demo sets per layout: ``shipped`` (its one shortest-path demo: both methods keep one stage, and
-differ only in the rule that moves it) and ``noisy-expert`` (``--demos`` demos from the true start,
+Two demo sets per layout: ``shipped`` (its one shortest-path demo: every curriculum keeps one stage,
+and per-demo equals global-streak) and ``noisy-expert`` (``--demos`` demos from the true start,
 each a rollout of the optimal policy taking a random action with probability ``--demo-noise``, so
 the demos differ in length and path; the first is the shortest path). Success is measured from the
 true start (no replay) by one greedy episode every ``--measure-every`` policy steps; a run stops once
 solved at three measurements in a row. Reported: the env steps (policy + replayed; no stage
-evaluations exist in either mode) at the first measurement with success >= 0.8, medians over seeds.
+evaluations exist in any of them) at the first measurement with success >= 0.8, medians over seeds.
 
-Run: ``python -m dgql_sb3.experiments.per_demo_stages`` (3 layouts x 2 demo sets x 2 methods x 5
+Run: ``python -m dgql_sb3.experiments.per_demo_stages`` (3 layouts x 2 demo sets x 3 curricula x 5
 seeds, one process); writes ``--out``/``per_demo_stages.json`` and ``per_demo_stages.md``.
 """
 
@@ -43,7 +46,7 @@ from dgql_envs.wrappers import effective_kwargs
 
 SOLVED = 0.8
 LAYOUTS = ("DGQL/LineGrid-v0", "DGQL/RoomsGrid-v0", "DGQL/MazeGrid-v0")
-METHODS = ("global", "per-demo")
+METHODS = ("global", "global-streak", "per-demo")
 DEMO_SETS = ("shipped", "noisy-expert")
 
 
@@ -55,6 +58,8 @@ class Args:
     """gridworld ids"""
     demo_sets: tuple[str, ...] = DEMO_SETS
     """shipped (one shortest-path demo), noisy-expert (--demos demos of differing lengths)"""
+    methods: tuple[str, ...] = METHODS
+    """curricula to compare: global, global-streak, per-demo"""
     seeds: int = 5
     """seeds per layout, demo set and method (0 .. n-1)"""
     demos: int = 4
@@ -165,6 +170,8 @@ def train_one(layout: str, demo_set: str, method: str, seed: int, args: Args) ->
     model = QLearning(params.policy, env, seed=seed, **params.algorithm_kwargs)
     if method == "per-demo":
         curriculum = CurriculumCallback(per_demo=True, per_demo_successes=args.per_demo_successes)
+    elif method == "global-streak":
+        curriculum = CurriculumCallback(stage_check="training", window=args.per_demo_successes, threshold=1.0)
     else:
         kwargs = {k: v for k, v in (params.curriculum_kwargs or {}).items() if k in ("threshold", "window")}
         curriculum = CurriculumCallback(stage_check="training", **kwargs)
@@ -229,8 +236,10 @@ def report(runs: list[Run], args: Args) -> str:
         f"(seeds: {args.seeds}, budget {args.budget:,} policy steps, noisy-expert sets of {args.demos} demos "
         f"with action noise {args.demo_noise}). Q-learning and replay settings: `hyperparams/qlearning.yml`'s "
         "`...Replay-v0` entries (replay_noise 0.1, epsilon 0.1, step size 0.5). *global*: "
-        "`CurriculumCallback(stage_check=\"training\", threshold=0.8, window=10)`; *per-demo*: "
-        f"`CurriculumCallback(per_demo=True, per_demo_successes={args.per_demo_successes})`. Neither runs "
+        "`CurriculumCallback(stage_check=\"training\", threshold=0.8, window=10)`; *global-streak*: "
+        f"`CurriculumCallback(stage_check=\"training\", threshold=1.0, window={args.per_demo_successes})` "
+        "(per-demo's rule, one stage); *per-demo*: "
+        f"`CurriculumCallback(per_demo=True, per_demo_successes={args.per_demo_successes})`. None runs "
         "stage evaluations, so env steps = policy steps + replayed steps. Success: one greedy episode from "
         f"the true start every {args.measure_every} policy steps (not counted). A seed that never solved "
         "counts at its end; `>=` marks a median that is then a bound.",
@@ -256,7 +265,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in namespace.items()}
     args = Args(**values)
     if args.quick:
-        args = dataclasses.replace(args, layouts=args.layouts[:1], seeds=1, budget=min(args.budget, 5_000))
+        args = dataclasses.replace(args, layouts=args.layouts[:1], seeds=1, budget=min(args.budget, 1_000))
     return args
 
 
@@ -269,7 +278,7 @@ def main(argv: Sequence[str] | None = None) -> list[Run]:
     runs = []
     for layout in args.layouts:
         for demo_set in args.demo_sets:
-            for method in METHODS:
+            for method in args.methods:
                 for seed in range(args.seeds):
                     run = train_one(layout, demo_set, method, seed, args)
                     runs.append(run)
