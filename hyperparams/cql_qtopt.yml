@@ -15,21 +15,24 @@ Pendulum-v1:
   exploration_final_eps: 0.0
   policy_kwargs: "dict(net_arch=[64, 64])"
 
+# From pixels: QT-Opt's image entry (qtopt.yml: CnnPolicy = QT-Opt's PixelEncoder, [64, 64] heads, batch 32,
+# the settings of the state entries). The demo mix's online part is SB3's ReplayBuffer (two frames per
+# transition: 50,000 transitions of 64 px frames are ~1.2 GB).
 DGQL/BinGrasp-v0:
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: CnnPolicy
   demos: demos/bingrasp_100.npz
   cql_alpha: 1.0
   demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
-  learning_rate: 0.0001
+  learning_rate: 0.0003
   buffer_size: 50000
   learning_starts: 1000
-  batch_size: 64
-  gamma: 0.9
-  exploration_fraction: 0.2
+  batch_size: 32
+  gamma: 0.97
+  exploration_fraction: 0.1
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
-  policy_kwargs: "dict(net_arch=[256])"
+  policy_kwargs: "dict(net_arch=[64, 64])"
 
 # The network and batch of QT-Opt's (and DGQL's) BinGraspState entry, so the grasping comparison
 # (dgql_sb3/experiments/grasping.py) compares methods, not model sizes: [256, 256] with batch 256

@@ -29,22 +29,26 @@ MountainCarContinuous-v0:
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[64, 64])"
 
-# Plain QT-Opt on the grasping task (paper Figure 2a, "Qt-Opt").
+# Plain QT-Opt on the grasping task from the 64 px camera (paper Figure 2a, "Qt-Opt"). The settings of
+# the state entry below (gamma, exploration, [64, 64] heads) on pixels: CnnPolicy is QT-Opt's PixelEncoder
+# (patch conv 16 -> conv 32 s2 -> conv 32, a 64-d LayerNorm/tanh trunk: 84k parameters with the heads),
+# DrQ's random shifts (pad 4) on s and s', and the PixelReplayBuffer QT-Opt picks for images (uint8, one
+# frame per transition: 200,000 transitions in ~2.5 GB). Batch 32 (Nature DQN's on Atari pixels): a
+# gradient step costs ~0.65x of batch 64's here, and NatureCNN's [256] ~3x (benchmarks/results/pixels.txt).
 DGQL/BinGrasp-v0: &bingrasp-image
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: CnnPolicy
-  learning_rate: 0.0001
-  buffer_size: 50000
+  learning_rate: 0.0003
+  buffer_size: 200000
   learning_starts: 1000
-  batch_size: 64
-  gamma: 0.9
+  batch_size: 32
+  gamma: 0.97
   tau: 0.005
-  train_freq: 1
-  gradient_steps: 1
-  exploration_fraction: 0.2
+  exploration_fraction: 0.1
   exploration_initial_eps: 0.5
   exploration_final_eps: 0.1
-  policy_kwargs: "dict(net_arch=[256])"
+  augmentation_pad: 4
+  policy_kwargs: "dict(net_arch=[64, 64])"
 
 # Gamma 0.97 and epsilon 0.5 -> 0.1 over the first 40,000 steps: the settings of the only DGQL runs
 # that reached stage 0 (docs/results.md 2.2, items 5-7; gamma 0.9 and 0.99 were slower). object_centric adds
@@ -72,14 +76,22 @@ DGQL/BinGraspState-v0: &bingrasp-state
   # (docs/results.md, "DGQL on BinGrasp: what the stall was").
   normalize: "{'norm_obs': True, 'norm_reward': False}"
 
-# DGQL: QT-Opt + the noisy-replay curriculum (shipped demos loaded by the Replay id).
+# DGQL from pixels: the image entry above on the curriculum of the state Replay entry below (K = 25,
+# start reuse, evaluations every 500 policy steps, 5000 at the true start).
 DGQL/BinGraspReplay-v0:
   <<: *bingrasp-image
+  n_envs: 1
+  env_kwargs:
+    num_stages: 25
+    replay_noise: 0.05
+    start_pool_size: 64
+    fresh_replay_share: 0.1
   callback:
     - dgql_sb3.callbacks.CurriculumCallback:
         threshold: 0.8
-        eval_freq: 5000
+        eval_freq: 500
         n_eval_episodes: 10
+        final_stage_eval_freq: 5000
 
 # The recommended DGQL loop on state observations (benchmarks/bench_dgql_loop.py, docs/bingrasp.md):
 # K = 25 stages (the shipped demos have 20-28 steps: about one demo step per stage), start reuse
