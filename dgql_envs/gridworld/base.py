@@ -59,7 +59,8 @@ class GridWorldEnv(gym.Env[np.int64, np.int64]):
 
     ## Exact values
     :meth:`optimal_q` and :meth:`optimal_v` give ``Q*``/``V*`` for a discount ``gamma`` by value
-    iteration; :meth:`non_terminal_states` lists the cells the Q-error is averaged over.
+    iteration; :meth:`non_terminal_states` lists the cells the Q-error is averaged over;
+    :attr:`transitions` is the whole (deterministic) dynamics as a ``next_state[s, a]`` table.
 
     ## Version History
     * v0: initial version.
@@ -103,6 +104,13 @@ class GridWorldEnv(gym.Env[np.int64, np.int64]):
                 if 0 <= r < self.rows and 0 <= c < self.cols and self.grid[r, c] != WALL:
                     table[self._to_state(row, col), action] = self._to_state(r, c)
         return table
+
+    @property
+    def transitions(self) -> np.ndarray:
+        """``next_state[s, a]`` for every cell and action, read-only (walls map to themselves)."""
+        view = self._next_state.view()
+        view.flags.writeable = False
+        return view
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
