@@ -10,6 +10,7 @@ import pytest
 
 from dgql_sb3.experiments.value_propagation import (
     RunResult,
+    _make_dqn_class,
     hyperparameters,
     jobs,
     parse_args,
@@ -132,3 +133,27 @@ def test_every_flag_has_help(capsys):
     for flag in ("--qlearning-budget", "--full", "--min-steps", "--exploration-steps", "--workers", "--out"):
         assert flag in text
     assert text.count("(default:") >= 7
+
+
+def test_the_studys_dqn_acts_and_learns_as_sb3s_dqn():
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import DQN
+
+    import dgql_envs  # noqa: F401  (registers the ids)
+
+    def learn(algorithm_class):
+        env = gym.make("DGQL/RoomsGrid-v0")
+        model = algorithm_class("MlpPolicy", env, learning_starts=100, batch_size=16, policy_kwargs={"net_arch": [16]},
+                                exploration_fraction=0.5, seed=3)  # fmt: skip
+        return model.learn(400)
+
+    # the same actions all along (epsilon-greedy from step 100 on) give the same training run
+    reference, lean = learn(DQN), learn(_make_dqn_class())
+    assert all(torch.equal(a, b) for a, b in zip(lean.policy.parameters(), reference.policy.parameters()))
+    # an untrained network's greedy actions vary from cell to cell: the lean and SB3's predict agree on each
+    fresh = _make_dqn_class()("MlpPolicy", gym.make("DGQL/RoomsGrid-v0"), policy_kwargs={"net_arch": [16]}, seed=4)
+    cells = fresh.env.get_attr("unwrapped")[0].free_states()
+    greedy = [int(fresh.predict(np.array([c]), deterministic=True)[0][0]) for c in cells]
+    assert greedy == [int(DQN.predict(fresh, np.array([c]), deterministic=True)[0][0]) for c in cells]
+    assert len(set(greedy)) > 1, "the case must have more than one greedy action"

@@ -9,8 +9,10 @@ episodes). Every hyperparameter comes from ``hyperparams/qlearning.yml`` and ``h
 gives beta, the evaluation schedule and the window); the script adds only the study's budgets.
 
 Run: ``python -m dgql_sb3.experiments.value_propagation`` (``make study``; Q-learning on all four
-layouts, DQN on the three shipped ones, 5 seeds, about 12-15 minutes on 2 cores); ``--full`` adds DQN
-on the 40-cell line grid. ``--quick`` is a smoke run. Writes, under ``--out``:
+layouts, DQN on the three shipped ones, 5 seeds; DQN's gradient steps are most of its time, the
+Q-learning baselines' 200,000 steps run through :mod:`dgql_sb3.qlearning.fast`, which gives the same
+numbers as :class:`dgql_sb3.QLearning` stepping the env, ``--reference-qlearning``); ``--full`` adds
+DQN on the 40-cell line grid. ``--quick`` is a smoke run. Writes, under ``--out``:
 
 - ``value_propagation.md``: env steps to success >= 0.8 from the true start, every env step
   counted in one total (policy steps + replayed steps + stage-evaluation steps) with its parts, and
@@ -61,7 +63,7 @@ class Args:
     """base algorithms, each run plain and with DGQL: qlearning, dqn"""
     full: bool = False
     """run DQN on every layout too (by default DQN runs on the shipped layouts only, which keeps
-    `make study` near 12-15 minutes; the 40-cell line grid adds about 15 minutes of DQN)"""
+    `make study` short; the 40-cell line grid adds about 15 minutes of DQN)"""
     seeds: int = 5
     """seeds per method, layout and stage check (seeds 0 .. n-1)"""
     qlearning_budget: int = 200_000
@@ -77,6 +79,10 @@ class Args:
     (exploration_fraction * n_timesteps), whatever the budget"""
     workers: int = 2
     """parallel processes (one run each)"""
+    reference_qlearning: bool = False
+    """run the Q-learning baselines through dgql_sb3.QLearning and the gym env, step by step (by default
+    they run through dgql_sb3.qlearning.fast, the same run on the gridworld's transition table: the same
+    numbers, about 50 times faster)"""
     out: Path = Path("docs")
     """folder for the table, plot and JSON files"""
     quick: bool = False
@@ -190,11 +196,87 @@ def hyperparameters(algorithm: str, env_id: str, dgql: bool) -> Hyperparameters:
 # -- one run ------------------------------------------------------------------------------------------------
 
 
+def _algorithm_kwargs(params: Hyperparameters, budget: int, args: Args) -> dict[str, Any]:
+    """The YAML's algorithm kwargs, with epsilon's decay kept at the YAML's steps whatever the budget."""
+    algorithm_kwargs = dict(params.algorithm_kwargs)
+    exploration_steps = args.exploration_steps or params.exploration_steps
+    if "exploration_fraction" in algorithm_kwargs:
+        algorithm_kwargs["exploration_fraction"] = min(1.0, exploration_steps / budget)
+    return algorithm_kwargs
+
+
+def _record(
+    result: RunResult, args: Args, timesteps: int, replay: int, evals: int, stage: int, error: float, success: float
+) -> bool:
+    """Append one measurement to ``result``; False once the run may stop (solved at 3 measurements in a row)."""
+    result.timesteps.append(timesteps)
+    result.replay_steps.append(replay)
+    result.eval_steps.append(evals)
+    result.stage.append(stage)
+    result.q_error.append(error)
+    result.success.append(success)
+    if timesteps >= args.min_steps and min(result.success[-3:]) >= SOLVED:
+        result.stopped_solved = True
+        return False
+    return True
+
+
+def _make_dqn_class() -> type:
+    """SB3's DQN with a leaner greedy action for one ``Discrete`` observation at a time; the same actions.
+
+    ``DQN.predict`` goes through ``policy.predict``, which switches every module to eval mode, converts
+    and one-hot encodes the observation and checks its shape on every call: most of the time of the
+    study's 10-episode stage evaluations. This ``predict`` draws the same epsilon-greedy random numbers,
+    feeds the Q-network the same one-hot row (a row of an identity matrix, the same float32 values as
+    ``F.one_hot(...).float()``) and takes the same argmax; between gradient steps (the parameters'
+    versions unchanged) a state's greedy action is looked up instead of recomputed. Anything else (a
+    batch of observations, other spaces) goes to ``DQN.predict``.
+    """
+    import torch as th
+    from gymnasium import spaces
+    from stable_baselines3 import DQN
+
+    class DiscreteObservationDQN(DQN):
+        def _setup_model(self) -> None:
+            super()._setup_model()
+            self._one_hot = (
+                th.eye(int(self.observation_space.n)) if isinstance(self.observation_space, spaces.Discrete) else None
+            )
+            self._greedy_cache: dict[int, np.ndarray] = {}
+            self._greedy_cache_key: tuple[int, ...] = ()
+
+        def predict(  # type: ignore[override]
+            self,
+            observation: np.ndarray,
+            state: tuple[np.ndarray, ...] | None = None,
+            episode_start: np.ndarray | None = None,
+            deterministic: bool = False,
+        ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+            if self._one_hot is None or not isinstance(observation, np.ndarray) or observation.shape != (1,):
+                return super().predict(observation, state, episode_start, deterministic)
+            # DQN.predict draws from the global generator: the same draw keeps the same run.
+            if not deterministic and np.random.rand() < self.exploration_rate:  # noqa: NPY002
+                return np.array([self.action_space.sample()]), state
+            key = tuple(p._version for p in self.q_net.parameters())
+            if key != self._greedy_cache_key:
+                self._greedy_cache, self._greedy_cache_key = {}, key
+            cell = int(observation[0])
+            action = self._greedy_cache.get(cell)
+            if action is None:
+                with th.no_grad():
+                    action = self.q_net.q_net(self._one_hot[cell : cell + 1]).argmax(dim=1).numpy()
+                self._greedy_cache[cell] = action
+            return action.copy(), state
+
+    return DiscreteObservationDQN
+
+
 def train_one(job: Job, args: Args) -> RunResult:
     """Train ``job`` and measure it every ``args.measure_every`` policy steps."""
+    if job.algorithm == "qlearning" and job.stage_checks == "none" and not args.reference_qlearning:
+        return train_qlearning_baseline_on_table(job, args)
     import gymnasium as gym
     import torch
-    from stable_baselines3 import DQN
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -216,11 +298,8 @@ def train_one(job: Job, args: Args) -> RunResult:
         demos = dgql_envs.shipped_demos(dgql_envs.GRIDWORLDS[env_id][2])
     env = gym.make(env_id, demos=demos, **params.env_kwargs, **env_kwargs) if dgql else gym.make(env_id, **env_kwargs)
     budget = args.qlearning_budget if job.algorithm == "qlearning" else args.dqn_budget
-    algorithm_kwargs = dict(params.algorithm_kwargs)
-    exploration_steps = args.exploration_steps or params.exploration_steps
-    if "exploration_fraction" in algorithm_kwargs:  # the YAML's decay in steps, whatever the budget
-        algorithm_kwargs["exploration_fraction"] = min(1.0, exploration_steps / budget)
-    algorithm_class = QLearning if job.algorithm == "qlearning" else DQN
+    algorithm_kwargs = _algorithm_kwargs(params, budget, args)
+    algorithm_class = QLearning if job.algorithm == "qlearning" else _make_dqn_class()
     model = algorithm_class(params.policy, env, seed=job.seed, **algorithm_kwargs)
     curriculum = (
         CurriculumCallback(**{**(params.curriculum_kwargs or {}), "stage_check": job.stage_checks})
@@ -239,20 +318,55 @@ def train_one(job: Job, args: Args) -> RunResult:
 
         def _on_step(self) -> bool:
             assert self.parent is not None and self.training_env is not None
-            result.timesteps.append(self.num_timesteps)
-            result.replay_steps.append(curriculum.replay_steps() if curriculum else 0)
-            result.eval_steps.append(curriculum.eval_steps if curriculum else 0)
-            result.stage.append(curriculum.stage if curriculum else 0)
-            result.q_error.append(q_error(q_values(self.model, states), q_star))
-            result.success.append(self.parent.last_success)  # type: ignore[attr-defined]
-            if self.num_timesteps >= args.min_steps and min(result.success[-3:]) >= SOLVED:
-                result.stopped_solved = True
-                return False
-            return True
+            return _record(
+                result, args, self.num_timesteps,
+                curriculum.replay_steps() if curriculum else 0,
+                curriculum.eval_steps if curriculum else 0,
+                curriculum.stage if curriculum else 0,
+                q_error(q_values(self.model, states), q_star),
+                self.parent.last_success,  # type: ignore[attr-defined]
+            )  # fmt: skip
 
     measure = SuccessEvalCallback(true_start, args.measure_every, n_eval_episodes=1, callback_after_eval=Recorder())
     start = time.perf_counter()
     model.learn(budget, callback=[c for c in (curriculum, measure) if c is not None])
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def train_qlearning_baseline_on_table(job: Job, args: Args) -> RunResult:
+    """A plain Q-learning run of :func:`train_one` through :func:`dgql_sb3.qlearning.fast.q_learning_on_table`.
+
+    The same run and measurements as ``train_one`` with ``--reference-qlearning`` (the same seed, draws,
+    updates and stopping rule, so the same numbers; ``tests/test_fast_qlearning.py`` compares them):
+    every ``measure_every`` steps, before that step's update, the greedy policy's one episode from the
+    true start (deterministic, so it is the success rate) and the Q-error.
+    """
+    import gymnasium as gym
+
+    import dgql_envs  # noqa: F401  (registers the ids)
+    from dgql_sb3.callbacks import q_error
+    from dgql_sb3.qlearning.fast import greedy_reaches_goal, q_learning_on_table
+
+    env_id, layout_kwargs = parse_layout(job.layout)
+    params = hyperparameters(job.algorithm, env_id, dgql=False)
+    base = gym.make(env_id, **layout_kwargs).unwrapped
+    limit = base.default_max_episode_steps if layout_kwargs else gym.spec(env_id).max_episode_steps  # type: ignore[attr-defined]
+    algorithm_kwargs = _algorithm_kwargs(params, args.qlearning_budget, args)
+    states = base.non_terminal_states()  # type: ignore[attr-defined]
+    q_star = base.optimal_q(algorithm_kwargs.get("gamma", 0.99))[states]  # type: ignore[attr-defined]
+    transitions, start_state, goal = base.transitions, base.start_state, base.goal_state  # type: ignore[attr-defined]
+    result = RunResult(job.layout, job.algorithm, job.stage_checks, job.seed)
+
+    def measure(timesteps: int, q_table: np.ndarray) -> bool:
+        success = float(greedy_reaches_goal(q_table, transitions, start_state, goal, limit))
+        return _record(result, args, timesteps, 0, 0, 0, q_error(q_table[states], q_star), success)
+
+    start = time.perf_counter()
+    q_learning_on_table(
+        transitions, start_state, goal, limit, args.qlearning_budget, seed=job.seed, callback=measure,
+        callback_every=args.measure_every, **algorithm_kwargs,
+    )  # fmt: skip
     result.seconds = time.perf_counter() - start
     return result
 
@@ -590,14 +704,22 @@ def cli() -> None:
 
 
 def train_all(args: Args) -> list[RunResult]:
-    """Every run of :func:`jobs`, ``args.workers`` at a time, longest first."""
+    """Every run of :func:`jobs`, ``args.workers`` at a time, longest first (``--workers 1``: in this process)."""
     todo = sorted(jobs(args), key=lambda job: (job.algorithm != "dqn", job.stage_checks != "evaluation"))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     runs: list[RunResult] = []
-    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
+
+    def report(run: RunResult) -> None:
+        runs.append(run)
+        print(f"done {run.layout} {run.method} {run.stage_checks} {run.seed} in {run.seconds:.0f}s", flush=True)
+
+    if args.workers <= 1:  # every run seeds its own generators, so it runs the same here as in a worker
+        for job in todo:
+            report(train_one(job, args))
+        return runs
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         for run in pool.imap_unordered(_run, [(job, args) for job in todo]):
-            runs.append(run)
-            print(f"done {run.layout} {run.method} {run.stage_checks} {run.seed} in {run.seconds:.0f}s", flush=True)
+            report(run)
     return runs
 
 
