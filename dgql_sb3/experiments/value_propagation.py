@@ -350,12 +350,13 @@ def train_qlearning_baseline_on_table(job: Job, args: Args) -> RunResult:
 
     env_id, layout_kwargs = parse_layout(job.layout)
     params = hyperparameters(job.algorithm, env_id, dgql=False)
-    base = gym.make(env_id, **layout_kwargs).unwrapped
-    limit = base.default_max_episode_steps if layout_kwargs else gym.spec(env_id).max_episode_steps  # type: ignore[attr-defined]
+    base: Any = gym.make(env_id, **layout_kwargs).unwrapped  # type: ignore[arg-type]
+    registered = gym.spec(env_id).max_episode_steps  # every gridworld id has one
+    limit: int = base.default_max_episode_steps if layout_kwargs or registered is None else registered
     algorithm_kwargs = _algorithm_kwargs(params, args.qlearning_budget, args)
-    states = base.non_terminal_states()  # type: ignore[attr-defined]
-    q_star = base.optimal_q(algorithm_kwargs.get("gamma", 0.99))[states]  # type: ignore[attr-defined]
-    transitions, start_state, goal = base.transitions, base.start_state, base.goal_state  # type: ignore[attr-defined]
+    states = base.non_terminal_states()
+    q_star = base.optimal_q(algorithm_kwargs.get("gamma", 0.99))[states]
+    transitions, start_state, goal = base.transitions, base.start_state, base.goal_state
     result = RunResult(job.layout, job.algorithm, job.stage_checks, job.seed)
 
     def measure(timesteps: int, q_table: np.ndarray) -> bool:

@@ -95,10 +95,7 @@ def _draws_from_raw(rng: np.random.Generator, n_steps: int, n_actions: int) -> D
     actions = (halves * np.uint64(n_actions)) >> np.uint64(32)
     # Leave the generator as the methods would: a high half buffered after a fresh last step (the
     # last half used stays in ``uinteger`` either way).
-    state = bit_generator.state
-    state["has_uint32"] = int(fresh[-1])
-    state["uinteger"] = last_high
-    bit_generator.state = state
+    bit_generator.state = {**bit_generator.state, "has_uint32": int(fresh[-1]), "uinteger": last_high}
     return keys.tolist(), actions.astype(np.int64).tolist(), uniforms.tolist()
 
 
