@@ -35,7 +35,7 @@ DGQL/BinGrasp-v0:
   policy_kwargs: "dict(net_arch=[64, 64])"
 
 # The network and batch of QT-Opt's (and DGQL's) BinGraspState entry, so the grasping comparison
-# (dgql_sb3/experiments/grasping.py) compares methods, not model sizes: [256, 256] with batch 256
+# (dgql_sb3/experiments/grasping/) compares methods, not model sizes: [256, 256] with batch 256
 # cost 25x QT-Opt's CPU time per gradient step (docs/grasping/README.md).
 DGQL/BinGraspState-v0:
   n_timesteps: 400000

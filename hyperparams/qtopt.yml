@@ -54,7 +54,7 @@ DGQL/BinGrasp-v0: &bingrasp-image
 # that reached stage 0 (docs/results.md 2.2, items 5-7; gamma 0.9 and 0.99 were slower). object_centric adds
 # the nearest object's pose, shape and size to the state: with per-object slots only, a grasp learnt
 # on one object did not carry over to the others and DGQL plateaued at 0.25-0.55 per stage (2.2, item 6).
-# Every method of the grasping comparison gets the same observation (dgql_sb3/experiments/grasping.py).
+# Every method of the grasping comparison gets the same observation (dgql_sb3/experiments/grasping/).
 DGQL/BinGraspState-v0: &bingrasp-state
   n_timesteps: 400000
   policy: MlpPolicy

@@ -1,6 +1,6 @@
 # SAC (Stable-Baselines3) driven by the DGQL curriculum: the same noisy-replay envs and
 # CurriculumCallback as DGQL with QT-Opt (hyperparams/qtopt.yml), so that the grasping comparison
-# (dgql_sb3/experiments/grasping.py) can ask whether DGQL needs QT-Opt. The env settings and the
+# (dgql_sb3/experiments/grasping/) can ask whether DGQL needs QT-Opt. The env settings and the
 # callback are those of qtopt.yml's entries of the same ids; the SAC settings are SB3's defaults
 # with the network, batch, gamma, buffer and learning_starts of QT-Opt's BinGrasp entries.
 # Named sac_dgql.yml, not sac.yml: the zoo entry reads hyperparams/<algo>.yml by default and a sac.yml

@@ -335,22 +335,35 @@ def test_bad_demo_files_are_rejected(tmp_path: Path, state_env):
 
 
 # -- SB3 through SubprocVecEnv -------------------------------------------------------------------------------
-def test_sb3_short_run_in_subprocesses(demos_100):
-    from stable_baselines3 import SAC
+@pytest.fixture(scope="module")
+def subprocess_envs():
+    """Two curriculum envs in SubprocVecEnv workers (forkserver), shared by the smoke runs: starting the
+    workers (each imports robosuite and builds its env) is most of a smoke run's time.
+
+    K = 30 > every demo's length: the top stages replay up to the lift, and with time_limit=1 the one
+    policy step decides success. Each test sets the stage it starts from.
+    """
+    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    makers = [
-        dgql_envs.EnvMaker("DGQL/BinGraspStateReplay-v0", curriculum_stage=9, num_stages=10, time_limit=20)
-        for _ in range(2)
-    ]
-    vec_env = SubprocVecEnv(makers)
-    try:
-        model = SAC("MlpPolicy", vec_env, learning_starts=16, batch_size=16, policy_kwargs={"net_arch": [8]}, seed=0)
-        model.learn(total_timesteps=48)
-        assert model.num_timesteps >= 48
-        assert vec_env.get_attr("curriculum_stage") == [9, 9]
-    finally:
-        vec_env.close()
+    kwargs = dict(curriculum_stage=29, num_stages=30, time_limit=1, start_pool_size=4, fresh_replay_share=0.25)
+    vec = make_vec_env(
+        dgql_envs.EnvMaker("DGQL/BinGraspStateReplay-v0", **kwargs), n_envs=2, seed=0,
+        vec_env_cls=SubprocVecEnv, vec_env_kwargs={"start_method": "forkserver"},
+    )  # fmt: skip
+    yield vec
+    vec.close()
+
+
+def test_sb3_short_run_in_subprocesses(subprocess_envs):
+    from stable_baselines3 import SAC
+
+    subprocess_envs.env_method("set_curriculum_stage", 9)
+    model = SAC("MlpPolicy", subprocess_envs, learning_starts=16, batch_size=16, policy_kwargs={"net_arch": [8]},
+                seed=0)  # fmt: skip
+    model.learn(total_timesteps=48)
+    assert model.num_timesteps >= 48
+    assert subprocess_envs.get_attr("curriculum_stage") == [9, 9]  # no callback: the stage stays where it was set
 
 
 # -- the arm drive --------------------------------------------------------------------------------------------
@@ -501,35 +514,26 @@ def test_start_reuse_restores_replay_end_states_exactly_with_one_frame_per_reset
         env.close()
 
 
-def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_reuse(tmp_path):
+def test_two_subprocess_envs_with_the_curriculum_callback_stepping_stages_and_reuse(subprocess_envs, tmp_path):
     """QT-Opt on 2 SubprocVecEnv workers (forkserver), start reuse on, the callback moves the stage."""
-    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from dgql_sb3 import CurriculumCallback, QTOpt
 
-    # K = 30 > every demo's length: the top stages replay up to the lift, and with time_limit=1 the
-    # one policy step decides success, so an untrained policy passes them (the test is the plumbing).
-    kwargs = dict(num_stages=30, time_limit=1, start_pool_size=4, fresh_replay_share=0.25)
-    vec = make_vec_env(
-        dgql_envs.EnvMaker("DGQL/BinGraspStateReplay-v0", **kwargs), n_envs=2, seed=0,
-        vec_env_cls=SubprocVecEnv, vec_env_kwargs={"start_method": "forkserver"},
-    )  # fmt: skip
-    try:
-        model = QTOpt("MlpPolicy", vec, learning_starts=16, batch_size=16, policy_kwargs={"net_arch": [8]}, seed=0)
-        model.set_logger(configure(str(tmp_path), ["csv"]))
-        callback = CurriculumCallback(threshold=0.5, eval_freq=10, n_eval_episodes=4)
-        model.learn(80, callback=callback)
-        assert callback.stage < 29, [(r.evaluated_stage, r.success) for r in callback.history]
-        assert vec.get_attr("curriculum_stage") == [callback.stage] * 2
-        assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
-        assert callback.eval_env.get_attr("start_pool")[0] is not None  # evaluations reuse starts too
-        assert callback.restored_starts() == sum(vec.get_attr("total_restored_starts")) > 0
-        log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-        assert "curriculum/restored_starts" in log
-    finally:
-        vec.close()
+    vec = subprocess_envs
+    vec.env_method("set_curriculum_stage", 29)  # the top: an untrained policy passes it (the test is the plumbing)
+    model = QTOpt("MlpPolicy", vec, learning_starts=16, batch_size=16, policy_kwargs={"net_arch": [8]}, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = CurriculumCallback(threshold=0.5, eval_freq=10, n_eval_episodes=4)
+    model.learn(80, callback=callback)
+    assert callback.stage < 29, [(r.evaluated_stage, r.success) for r in callback.history]
+    assert callback.history[0].evaluated_stage == 29
+    assert vec.get_attr("curriculum_stage") == [callback.stage] * 2
+    assert callback.eval_env.get_attr("curriculum_stage") == [callback.stage]
+    assert callback.eval_env.get_attr("start_pool")[0] is not None  # evaluations reuse starts too
+    assert callback.restored_starts() == sum(vec.get_attr("total_restored_starts")) > 0
+    log = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert "curriculum/restored_starts" in log
 
 
 def test_replay_ids_default_to_the_measured_curriculum_shape():

@@ -391,7 +391,7 @@ def test_a_worker_whose_suite_died_before_it_started_ends_at_once() -> None:
     assert child.returncode == 0 and "ran its job" in child.stdout
 
 
-def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
+def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden(tmp_path: Path) -> None:
     from dgql_sb3.buffers import demo_transitions
     from dgql_sb3.experiments.probes import bc_copycat
     from dgql_sb3.experiments.probes.imitation_probe import GRIP_COMMAND_FEATURE, STATE_ID
@@ -404,13 +404,16 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
     assert not hidden.next_observations[:, GRIP_COMMAND_FEATURE].any()
     columns = [i for i in range(replayed.observations.shape[1]) if i != GRIP_COMMAND_FEATURE]
     assert (hidden.observations[:, columns] == replayed.observations[:, columns]).all()  # nothing else changed
+    # The command on the set's first 4 demos (the replay of all 100 would be most of its time).
+    first4 = dataclasses.replace(demos, demos=demos.demos[:4]).save(tmp_path / "first4.npz")
     result = subprocess.run(
-        [sys.executable, "-m", "dgql_sb3.experiments.probes.bc_copycat", "--demos", "demos/bingrasp_100.npz",
+        [sys.executable, "-m", "dgql_sb3.experiments.probes.bc_copycat", "--demos", str(first4),
          "--seeds", "1", "--scenes", "1", "--updates", "20"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "2471 demo steps" in result.stdout and "20 updates per clone" in result.stdout
+    steps = sum(len(demo.actions) for demo in demos.demos[:4])  # 104: every step of every demo is replayed
+    assert f"{steps} demo steps" in result.stdout and "20 updates per clone" in result.stdout
     for variant in ("kept", "hidden"):
         summary = re.search(rf"command {variant}\s+\(1 seeds\): closes where the expert starts to (\d\.\d\d) ± 0\.00, "
                             r"success (\d\.\d\d)", result.stdout)  # fmt: skip
@@ -418,18 +421,20 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden() -> None:
 
 
 @pytest.mark.parametrize("method", ["dgql", "awac"])  # a curriculum (replay steps, stage), a demo buffer (offline)
-def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path: Path) -> None:
+def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path: Path, capsys) -> None:
     import os
     import signal
     import time
 
-    command = [sys.executable, "-m", "dgql_sb3.experiments.grasping", "--quick", "--methods", method,
-               "--conditions", "demos100", "--seeds", "1", "--budget", "3000", "--checkpoint-every", "1000",
-               "--no-progress", "--out", str(tmp_path)]  # fmt: skip
+    # The first checkpoint comes at 300 env steps, two true-start checks (0, 200) and, for DGQL, curriculum
+    # checks in; the kill lands there, 500 env steps (seconds of work) before the job would end.
+    budget = 800
+    arguments = ["--quick", "--methods", method, "--conditions", "demos100", "--seeds", "1", "--budget", str(budget),
+                 "--checkpoint-every", "300", "--no-progress", "--out", str(tmp_path)]  # fmt: skip
     checkpoints = tmp_path / "jobs" / ".checkpoints" / f"{method}__demos100__seed0"
     # start_new_session: SIGKILL to the whole group, the suite and its worker, as a machine shut down does.
-    suite = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                             start_new_session=True)  # fmt: skip
+    suite = subprocess.Popen([sys.executable, "-m", "dgql_sb3.experiments.grasping", *arguments], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and suite.poll() is None and not list(checkpoints.glob("*/state.json")):
         time.sleep(0.1)
@@ -437,16 +442,17 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path:
     suite.wait(timeout=30)
     (saved,) = [json.loads(p.read_text()) for p in checkpoints.glob("*/state.json")]
     assert not list((tmp_path / "jobs").glob("*.json")), "the job ended before it was killed"
-    assert 0 < saved["policy_steps"] <= saved["env_steps"] < 3000
+    assert 0 < saved["policy_steps"] <= saved["env_steps"] < budget
 
-    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert "1 jobs: 0 finished (skipped), 1 to run" in rerun.stdout
+    # The rerun as the same command, in this process (its job still runs in a spawned worker, as any job does).
+    grasping.main(arguments)
+    assert "1 jobs: 0 finished (skipped), 1 to run" in capsys.readouterr().out
     result = json.loads((tmp_path / "jobs" / f"{method}__demos100__seed0.json").read_text())
     assert result["resumes"] == [{key: saved[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
     assert result["curve"][: len(saved["curve"])] == saved["curve"]  # the checks before the cut are kept
+    assert len(result["curve"]) > len(saved["curve"])  # and the resumed job checks again
     assert [steps for steps, _success in result["curve"]] == sorted({s for s, _ in result["curve"]})
-    assert result["env_steps"] == result["policy_steps"] + result["replay_steps"] + result["eval_steps"] >= 3000
+    assert result["env_steps"] == result["policy_steps"] + result["replay_steps"] + result["eval_steps"] >= budget
     assert result["policy_steps"] > saved["policy_steps"] and result["cpu_s"] >= saved["cpu_s"]
     assert result["replay_steps"] >= saved["replay_steps"] and result["eval_steps"] >= saved["eval_steps"]
     if method == "dgql":
