@@ -140,5 +140,5 @@ def test_a_suite_job_whose_worker_is_killed_resumes_from_its_checkpoint(tmp_path
 
     result = json.loads((out / "jobs" / "dgql__demos100__seed0.json").read_text())
     assert len(result["resumes"]) == 1 and result["resumes"][0]["env_steps"] >= 100
-    assert result["env_steps"] >= 400 and result["final_eval"]["scenes"] == 2
+    assert result["env_steps"] >= 400 and result["final_eval"]["scenes"] == 2  # the quick preset: 400 steps, 2 scenes
     assert not checkpoints.exists()  # a finished job leaves no checkpoint
