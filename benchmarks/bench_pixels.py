@@ -63,8 +63,9 @@ BEFORE: dict[str, Any] = {
 @dataclass
 class Args:
     policy_steps: int = 500  # timed policy steps per loop row (after the warm-up)
+    before_steps: int = 150  # timed policy steps of the rows of the entries before (slow: ~6 per CPU second)
     warmup: int = 300  # random steps before learning starts (not timed)
-    gradient_steps: int = 30  # timed gradient steps per encoder row
+    gradient_steps: int = 20  # timed gradient steps per encoder row
     buffer_transitions: int = 200_000  # transitions in the memory measurement
     quick: bool = False
 
@@ -118,14 +119,16 @@ def entry_env(env_id: str, entry: dict[str, Any]) -> VecEnv:
     return env if normalize is None else VecNormalize(env, **normalize)
 
 
-def loop_speed(env_id: str, args: Args, overrides: dict[str, Any] | None = None) -> dict[str, float]:
+def loop_speed(
+    env_id: str, args: Args, overrides: dict[str, Any] | None = None, steps: int | None = None
+) -> dict[str, float]:
     """Policy steps per CPU second of the ``qtopt.yml`` entry of ``env_id`` (with ``overrides``)."""
     entry = read_hyperparams("qtopt", env_id)
     env = entry_env(env_id, entry)
     kwargs = {**model_kwargs(entry), **(overrides or {}), "learning_starts": args.warmup}
     model = QTOpt(entry["policy"], env, seed=0, **kwargs)
     clock = _Clock(args.warmup)
-    model.learn(args.warmup + args.policy_steps, callback=clock)
+    model.learn(args.warmup + (args.policy_steps if steps is None else steps), callback=clock)
     replayed = sum(env.get_attr("total_replay_steps")) if "Replay" in env_id else 0
     result = {
         "per_cpu_s": clock.steps / clock.cpu_seconds,
@@ -195,8 +198,11 @@ def main() -> None:
     args = Args(quick=parser.parse_args().quick)
     if args.quick:
         args.policy_steps, args.warmup, args.gradient_steps, args.buffer_transitions = 40, 64, 3, 5_000
+        args.before_steps = 20
     th.set_num_threads(1)
     print(f"# bench_pixels on {platform.node()}: {os.cpu_count()} cores, torch threads 1, mujoco {mujoco.__version__}")
+    # First, so that the process's RSS is the imports and the buffer only (envs hold ~0.7 GB each).
+    memory = buffer_memory(args.buffer_transitions)
     image_entry = read_hyperparams("qtopt", IMAGE_ID)
     print(f"# recommended image entry (hyperparams/qtopt.yml {IMAGE_ID}): {model_kwargs(image_entry)}")
 
@@ -218,11 +224,14 @@ def main() -> None:
         cost = gradient_step_ms(env_id, policy, policy_kwargs, batch, pad, steps)
         print(f"{label:62s} batch {batch:3d}  {cost:7.1f} ms", flush=True)
 
-    print(f"\n## 2. policy steps per CPU second ({args.warmup} warm-up steps, {args.policy_steps} timed)")
+    print(
+        f"\n## 2. policy steps per CPU second ({args.warmup} warm-up steps, {args.policy_steps} timed; "
+        f"{args.before_steps} for the entries before)"
+    )
     rows: dict[str, dict[str, float]] = {}
 
-    def row(label: str, env_id: str, overrides: dict[str, Any] | None = None) -> dict[str, float]:
-        result = rows[label] = loop_speed(env_id, args, overrides)
+    def row(label: str, env_id: str, overrides: dict[str, Any] | None = None, steps: int | None = None) -> dict:
+        result = rows[label] = loop_speed(env_id, args, overrides, steps)
         print(
             f"{label:44s} {result['per_cpu_s']:6.1f} per CPU s  {result['per_s']:6.1f} per s   "
             f"replayed/step {result['replayed_per_step']:4.1f}   {result['encoder']}, batch {result['batch']}, "
@@ -235,11 +244,11 @@ def main() -> None:
     qtopt_image = row(f"QT-Opt {IMAGE_ID}", IMAGE_ID)
     dgql_state = row(f"DGQL {STATE_REPLAY_ID}", STATE_REPLAY_ID)
     dgql_image = row(f"DGQL {IMAGE_REPLAY_ID}", IMAGE_REPLAY_ID)
-    before_qtopt = row(f"QT-Opt {IMAGE_ID}, entry before", IMAGE_ID, BEFORE)
-    before_dgql = row(f"DGQL {IMAGE_REPLAY_ID}, entry before", IMAGE_REPLAY_ID, BEFORE)
+    before_qtopt = row(f"QT-Opt {IMAGE_ID}, entry before", IMAGE_ID, BEFORE, args.before_steps)
+    before_dgql = row(f"DGQL {IMAGE_REPLAY_ID}, entry before", IMAGE_REPLAY_ID, BEFORE, args.before_steps)
 
     print(f"\n## 3. memory of a {args.buffer_transitions:,}-transition pixel replay buffer (64 px RGB, uint8)")
-    memory = buffer_memory(args.buffer_transitions)
+    print("(measured first, in this process: RSS after the imports and the filled buffer)")
     two_frames = args.buffer_transitions * 2 * memory["frame_bytes"]
     print(
         f"transitions {memory['transitions']:,}, frames stored beside (time-outs) {memory['side_frames']:,}: "
