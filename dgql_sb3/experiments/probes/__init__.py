@@ -10,4 +10,6 @@ Each is a command, ``python -m dgql_sb3.experiments.probes.<name> --help``:
   only copy the command in force?
 * :mod:`.fixed_stage`: QT-Opt at one fixed curriculum stage, with raw and with normalized
   observations: can the learner do what one stage asks, apart from the curriculum?
+* :mod:`.dart_noise`: BinGrasp demo sets recorded with execution noise (DART), BC on each: does
+  recovery in the demos make a clone worth following?
 """
