@@ -125,10 +125,10 @@ class PixelReplayBuffer(ReplayBuffer):
                 f"PixelReplayBuffer stores image observations, got {observation_space}; use SB3's ReplayBuffer "
                 "for state observations"
             )
-        self.frame_shape = tuple(int(n) for n in image_space.shape)
+        self.frame_shape = tuple(int(n) for n in image_space.shape or ())
         # Channel-first frames (SB3 transposes images for its CNNs) are kept channel-last: a batch of
         # them is then a channels-last tensor without a copy (the faster layout of CPU convolutions).
-        self.channels_first = is_image_space_channels_first(image_space)
+        self.channels_first = is_image_space_channels_first(image_space)  # type: ignore[arg-type]
         channels, height, width = self.frame_shape if self.channels_first else (0, 0, 0)
         self.stored_shape = (height, width, channels) if self.channels_first else self.frame_shape
         self.optimize_memory_usage = False
@@ -167,7 +167,7 @@ class PixelReplayBuffer(ReplayBuffer):
         """Bytes of a full buffer: one frame per transition, vectors twice, actions, rewards, flags."""
         per_row = self.frame_bytes + 8 + 3 * 4 + self.action_dim * 4
         for key, shape in self.vector_shapes.items():
-            per_row += 2 * int(np.prod(shape)) * np.dtype(self.observation_space[key].dtype).itemsize  # type: ignore[index]
+            per_row += 2 * int(np.prod(shape)) * np.dtype(self.observation_space[key].dtype).itemsize  # type: ignore[index,arg-type]
         return self.buffer_size * self.n_envs * per_row
 
     def check_fits_in_memory(self) -> None:

@@ -398,12 +398,14 @@ def record_demo_set(
         )
 
     chunks = Path(chunk_dir) if chunk_dir is not None else None
-    demos, next_seed = [], seed
+    demos: list[Demo] = []
+    next_seed = seed
     if chunks is not None:
         demos, next_seed = _load_chunks(chunks, seed, env_kwargs, extras)
     try:
         _record_into(demos, num_demos, next_seed, env, noise, progress,
-                     None if chunks is None else lambda *chunk: _save_chunk(chunks, *chunk, demo_set),
+                     None if chunks is None
+                     else lambda batch, first, end: _save_chunk(chunks, batch, first, end, demo_set),
                      chunk_size)  # fmt: skip
     finally:
         env.close()

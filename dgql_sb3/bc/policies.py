@@ -46,6 +46,9 @@ class BCPolicy(BasePolicy):
         sign_dims: ``Box`` action dimensions read by sign, learnt by classification (default none).
     """
 
+    _sign_mask: th.Tensor  # buffers (register_buffer): typed for the checker
+    _sign_threshold: th.Tensor
+
     def __init__(
         self,
         observation_space: spaces.Space,

@@ -183,7 +183,7 @@ def check_augmentation_pad(pad: int, observation_space: spaces.Space) -> int:
         )
     keys = image_keys(observation_space)
     space = observation_space.spaces[keys[0]] if keys else observation_space  # type: ignore[attr-defined]
-    _, height, width = _channels_first_shape(space)
+    _, height, width = _channels_first_shape(space)  # type: ignore[arg-type]
     if pad >= min(height, width):
         raise ValueError(
             f"augmentation_pad must be smaller than the image ({height}x{width}), got {pad}; DrQ uses 4 at 84 px"
