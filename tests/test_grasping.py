@@ -249,7 +249,11 @@ def test_the_report_reads_the_end_of_a_curve_from_its_last_checks(suite: Path, t
     (tmp_path / "jobs" / "dgql__demos100__seed0.json").write_text(json.dumps(result))
     grasping.main(["--quick", "--report-only", "--no-progress", "--out", str(tmp_path)])
     (row,) = [line for line in (tmp_path / "grasping.md").read_text().splitlines() if line.startswith("| dgql")]
-    assert grasping.LAST_CHECKS == 5 and row.split(" | ")[4:6] == ["1.00 ± 0.00", "0.60 ± 0.00"]
+    cells = row.split(" | ")
+    assert grasping.LAST_CHECKS == 5 and cells[5:7] == ["1.00 ± 0.00", "0.60 ± 0.00"]
+    # The headline column is the job's final evaluation (2 scenes in the quick preset), not a check.
+    success = result["final_eval"]["success"]
+    assert cells[4] == f"**{success:.2f}** ± 0.00 ({result['final_eval']['stderr']:.3f})"
 
 
 def test_a_bad_job_file_is_refused(suite: Path, tmp_path: Path) -> None:
