@@ -45,6 +45,14 @@ def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
     os.replace(tmp, path)
 
 
+def complete_checkpoints(folder: Path) -> list[Path]:
+    """The checkpoints in ``folder`` whose ``state.json`` was written (the last file of one), oldest first."""
+    if not folder.is_dir():
+        return []
+    found = [p for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and (p / "state.json").is_file()]
+    return sorted(found, key=lambda p: int(p.name))
+
+
 class JobCheckpoint:
     """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume.
 
@@ -57,11 +65,7 @@ class JobCheckpoint:
         self.identity = json.loads(json.dumps(identity, default=str))  # as it reads back from state.json
 
     def _complete(self) -> list[Path]:
-        """The checkpoints whose ``state.json`` was written (the last file of one), oldest first."""
-        if not self.folder.is_dir():
-            return []
-        found = [p for p in self.folder.iterdir() if p.is_dir() and p.name.isdigit() and (p / "state.json").is_file()]
-        return sorted(found, key=lambda p: int(p.name))
+        return complete_checkpoints(self.folder)
 
     def latest(self) -> tuple[Path, dict[str, Any]] | None:
         """The newest complete checkpoint and its state, or ``None``.

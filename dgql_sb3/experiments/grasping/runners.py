@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
-from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY
+from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, complete_checkpoints
 from dgql_sb3.experiments.grasping.jobs import checkpoint_folder, run_job
 from dgql_sb3.experiments.grasping.presets import Job, Preset
 from dgql_sb3.experiments.pool import exit_when_orphaned, run_in_processes
@@ -65,12 +65,8 @@ def _write_checkpoint(checkpoints: Path, step: str, files: dict[str, bytes]) -> 
 
 
 def _latest_checkpoint(checkpoints: Path) -> tuple[str, dict[str, bytes]] | None:
-    complete = [p for p in checkpoints.iterdir() if p.name.isdigit() and (p / "state.json").is_file()] \
-        if checkpoints.is_dir() else []  # fmt: skip
-    if not complete:
-        return None
-    newest = max(complete, key=lambda p: int(p.name))
-    return newest.name, _read_folder(newest)
+    complete = complete_checkpoints(checkpoints)
+    return None if not complete else (complete[-1].name, _read_folder(complete[-1]))
 
 
 class _CheckpointStore:
