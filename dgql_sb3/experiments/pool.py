@@ -1,11 +1,13 @@
-"""Local workers that survive each other: one spawned process per job, a dead one retried from its checkpoint.
+"""Local workers that survive each other: spawned processes that run job after job, a dead one replaced.
 
-:func:`run_in_processes` runs at most ``workers`` jobs at a time, each in a process of its own. A job
-that raises is reported with its traceback and not retried (it would raise again). A job whose
-process dies without a result (killed by a signal: the OOM killer, a segfault in the simulator, a
-``kill -9``) is started once more; a grasping job then resumes from its newest checkpoint, so only
-what it did since that checkpoint is lost, and the other jobs never notice. (A process pool would
-be broken by one dead worker, and every job running in it cut off.)
+:func:`run_in_processes` runs at most ``workers`` jobs at a time in spawned worker processes; a
+worker runs one job after another, so the seconds of imports (torch, SB3, robosuite) are paid once
+per worker, not once per job. A job that raises is reported with its traceback and not retried (it
+would raise again); its worker goes on with the next job. A worker that dies without a result
+(killed by a signal: the OOM killer, a segfault in the simulator, a ``kill -9``) is replaced by a
+fresh process, which starts its job once more; a grasping job then resumes from its newest
+checkpoint, so only what it did since that checkpoint is lost, and the other jobs never notice. (A
+``multiprocessing`` pool would be broken by one dead worker, and every job running in it cut off.)
 
 Stopping the driver stops its workers: on ``SIGTERM``, ``SIGINT`` or any error the driver
 terminates every running job before it exits, and a worker whose driver was killed outright
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -25,8 +28,6 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from typing import Any, Generic, TypeVar
-
-import torch as th
 
 JobT = TypeVar("JobT")
 
@@ -57,26 +58,39 @@ def exit_when_orphaned(parent: int, poll_s: float = 2.0) -> None:
     threading.Thread(target=watch, name="exit-when-orphaned", daemon=True).start()
 
 
-def _worker(target: Callable[..., Any], job: Any, slot: int, parent: int, conn: Connection) -> None:
-    """A worker's body: one torch thread, end with the driver, send ``("ok", result)`` or ``("error", text)``."""
-    th.set_num_threads(1)
-    os.environ["OMP_NUM_THREADS"] = "1"
+def _worker(target: Callable[..., Any], slot: int, parent: int, conn: Connection) -> None:
+    """A worker's body: one torch thread, end with the driver; run the jobs it is sent, one at a time.
+
+    It answers each job with ``("ok", result)`` or ``("error", text)`` and ends when it is sent ``None``
+    (or its driver's end of the pipe closes). A worker serves many jobs, so the imports (torch, SB3,
+    robosuite: seconds per process) are paid once per worker, not once per job.
+    """
+    os.environ["OMP_NUM_THREADS"] = "1"  # read by torch when it is first imported (by a job, here)
+    if "torch" in sys.modules:  # already imported with the target's module
+        sys.modules["torch"].set_num_threads(1)
     exit_when_orphaned(parent)
-    try:
-        message: tuple[str, Any] = ("ok", target(job, slot))
-    except BaseException:  # noqa: BLE001  (reported to the driver, whatever it was)
-        message = ("error", traceback.format_exc())
-    conn.send(message)
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            break
+        if job is None:
+            break
+        try:
+            message: tuple[str, Any] = ("ok", target(job, slot))
+        except BaseException:  # noqa: BLE001  (reported to the driver, whatever it was)
+            message = ("error", traceback.format_exc())
+        conn.send(message)
     conn.close()
 
 
 @dataclass
-class _Running(Generic[JobT]):
-    job: JobT
+class _Worker(Generic[JobT]):
     process: Any
     conn: Connection
     slot: int
-    attempt: int
+    job: JobT | None = None
+    attempt: int = 0
     message: tuple[str, Any] | None = None
 
 
@@ -91,18 +105,21 @@ def run_in_processes(
     on_done: Callable[[JobT, Any, BaseException | None], None], retries: int = 1,
     on_retry: Callable[[JobT, str], None] | None = None,
 ) -> None:  # fmt: skip
-    """Run ``target(job, slot)`` for every job in spawned processes, ``workers`` at a time.
+    """Run ``target(job, slot)`` for every job in spawned worker processes, ``workers`` at a time.
+
+    A worker runs one job after another (its imports are paid once); a worker that dies is replaced
+    by a fresh process, and the job it was running is started again there (``retries`` times).
 
     Args:
         jobs: the jobs, started in this order.
-        target: a picklable (module-level) function; ``slot`` is 1..workers, free while the job runs
-            (a progress bar's position).
+        target: a picklable (module-level) function; ``slot`` is 1..workers, the worker's number
+            (a progress bar's position), held by one job at a time.
         workers: processes at a time (>= 1).
         on_done: called in the driver once per job with ``(job, result, None)``, or
             ``(job, None, error)`` where ``error`` is :class:`JobFailed` (the job raised) or
             :class:`WorkerDied` (its process died ``retries + 1`` times).
         retries: how often a job whose process died is started again.
-        on_retry: called with ``(job, why)`` before a dead job's process is started again.
+        on_retry: called with ``(job, why)`` before a dead job is started again.
 
     Raises:
         ValueError: ``workers`` < 1 or ``retries`` < 0.
@@ -113,16 +130,45 @@ def run_in_processes(
         raise ValueError(f"retries must be >= 0, got {retries}")
     context = get_context("spawn")
     queue: deque[tuple[JobT, int]] = deque((job, 0) for job in jobs)
-    running: list[_Running[JobT]] = []
+    pool: list[_Worker[JobT]] = []
     free_slots = list(range(workers, 0, -1))
 
-    def start(job: JobT, attempt: int) -> None:
-        receive, send = context.Pipe(duplex=False)
+    def spawn() -> _Worker[JobT]:
+        mine, theirs = context.Pipe(duplex=True)
         slot = free_slots.pop()
-        process = context.Process(target=_worker, args=(target, job, slot, os.getpid(), send), daemon=False)
+        process = context.Process(target=_worker, args=(target, slot, os.getpid(), theirs), daemon=False)
         process.start()
-        send.close()  # the driver keeps only its end: EOF once the worker is gone
-        running.append(_Running(job, process, receive, slot, attempt))
+        theirs.close()  # the driver keeps only its end: EOF once the worker is gone
+        worker: _Worker[JobT] = _Worker(process, mine, slot)
+        pool.append(worker)
+        return worker
+
+    def assign() -> None:
+        """Queued jobs to idle workers, spawning workers while there are fewer than ``workers``."""
+        idle = [w for w in pool if w.job is None]
+        while queue and (idle or len(pool) < workers):
+            worker = idle.pop(0) if idle else spawn()
+            worker.job, worker.attempt = queue.popleft()
+            worker.message = None
+            try:
+                worker.conn.send(worker.job)
+            except (BrokenPipeError, ConnectionResetError, EOFError):
+                pass  # it died while idle: its sentinel tells, and the job is started again
+
+    def retire(worker: _Worker[JobT]) -> None:
+        worker.process.join()
+        worker.conn.close()
+        pool.remove(worker)
+        free_slots.append(worker.slot)
+
+    def finish(worker: _Worker[JobT]) -> None:
+        job, message = worker.job, worker.message
+        worker.job, worker.message = None, None
+        assert job is not None and message is not None
+        if message[0] == "ok":
+            on_done(job, message[1], None)
+        else:
+            on_done(job, None, JobFailed(message[1]))
 
     def stop(_signum: int, _frame: Any) -> None:
         raise SystemExit(128 + _signum)
@@ -130,48 +176,58 @@ def run_in_processes(
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM,)} if in_main_thread else {}
     try:
-        while queue or running:
-            while queue and len(running) < workers:
-                start(*queue.popleft())
-            ready = set(wait([r.conn for r in running] + [r.process.sentinel for r in running]))
-            for item in list(running):
-                if item.conn in ready and item.message is None:
+        while queue or any(w.job is not None for w in pool):
+            assign()
+            ready = set(wait([w.conn for w in pool if w.job is not None] + [w.process.sentinel for w in pool]))
+            for worker in list(pool):
+                if worker.job is not None and worker.message is None and worker.conn in ready:
                     try:
-                        item.message = item.conn.recv()
+                        worker.message = worker.conn.recv()
                     except EOFError:
                         pass  # the worker died before it could answer
-                if item.process.sentinel not in ready:
-                    continue
-                item.process.join()
-                if item.message is None and item.conn.poll():
-                    try:
-                        item.message = item.conn.recv()
-                    except EOFError:
-                        pass
-                item.conn.close()
-                running.remove(item)
-                free_slots.append(item.slot)
-                if item.message is not None and item.message[0] == "ok":
-                    on_done(item.job, item.message[1], None)
-                elif item.message is not None:
-                    on_done(item.job, None, JobFailed(item.message[1]))
-                elif item.attempt < retries:
-                    why = f"its worker died ({_describe(item.process.exitcode)})"
-                    if on_retry is not None:
-                        on_retry(item.job, why)
-                    queue.appendleft((item.job, item.attempt + 1))
-                else:
-                    on_done(item.job, None, WorkerDied(
-                        f"its worker died {item.attempt + 1} times (last: {_describe(item.process.exitcode)})"
-                    ))  # fmt: skip
+                if worker.process.sentinel in ready:
+                    if worker.job is not None and worker.message is None and worker.conn.poll():
+                        try:
+                            worker.message = worker.conn.recv()
+                        except EOFError:
+                            pass
+                    dead_job, attempt, exitcode = worker.job, worker.attempt, None
+                    if worker.message is not None:
+                        finish(worker)
+                        dead_job = None
+                    retire(worker)
+                    exitcode = worker.process.exitcode
+                    if dead_job is None:
+                        continue
+                    if attempt < retries:
+                        why = f"its worker died ({_describe(exitcode)})"
+                        if on_retry is not None:
+                            on_retry(dead_job, why)
+                        queue.appendleft((dead_job, attempt + 1))
+                    else:
+                        on_done(dead_job, None, WorkerDied(
+                            f"its worker died {attempt + 1} times (last: {_describe(exitcode)})"
+                        ))  # fmt: skip
+                elif worker.message is not None:
+                    finish(worker)
+        for worker in pool:  # every job is done: the idle workers end
+            try:
+                worker.conn.send(None)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+        for worker in list(pool):
+            worker.process.join(timeout=30)
+            if worker.process.is_alive():
+                worker.process.terminate()
+            retire(worker)
     finally:
-        for item in running:  # the driver is stopping (a signal, Ctrl-C, an error): its jobs stop too
-            item.process.terminate()
-        for item in running:
-            item.process.join(timeout=10)
-            if item.process.is_alive():
-                item.process.kill()
-                item.process.join()
-            item.conn.close()
+        for worker in pool:  # the driver is stopping (a signal, Ctrl-C, an error): its jobs stop too
+            worker.process.terminate()
+        for worker in pool:
+            worker.process.join(timeout=10)
+            if worker.process.is_alive():
+                worker.process.kill()
+                worker.process.join()
+            worker.conn.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
