@@ -144,13 +144,19 @@ def test_the_studys_dqn_acts_and_learns_as_sb3s_dqn():
 
     def learn(algorithm_class):
         env = gym.make("DGQL/RoomsGrid-v0")
+        # the study's update rule (hyperparams/dqn.yml): a gradient step and a Polyak step (tau 0.02) per env step
         model = algorithm_class("MlpPolicy", env, learning_starts=100, batch_size=16, policy_kwargs={"net_arch": [16]},
-                                exploration_fraction=0.5, seed=3)  # fmt: skip
+                                exploration_fraction=0.5, train_freq=1, gradient_steps=1, target_update_interval=1,
+                                tau=0.02, seed=3)  # fmt: skip
         return model.learn(400)
 
-    # the same actions all along (epsilon-greedy from step 100 on) give the same training run
+    # the same actions all along (epsilon-greedy from step 100 on) and the same gradient and target steps (the
+    # lean train and _on_step) give the same training run, bit for bit: online and target networks
     reference, lean = learn(DQN), learn(_make_dqn_class())
+    assert lean._n_updates == reference._n_updates == 300
     assert all(torch.equal(a, b) for a, b in zip(lean.policy.parameters(), reference.policy.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(lean.q_net_target.parameters(), reference.q_net_target.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(lean.q_net.parameters(), lean.q_net_target.parameters()))
     # an untrained network's greedy actions vary from cell to cell: the lean and SB3's predict agree on each
     fresh = _make_dqn_class()("MlpPolicy", gym.make("DGQL/RoomsGrid-v0"), policy_kwargs={"net_arch": [16]}, seed=4)
     cells = fresh.env.get_attr("unwrapped")[0].free_states()

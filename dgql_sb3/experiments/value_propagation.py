@@ -83,6 +83,9 @@ class Args:
     """run the Q-learning baselines through dgql_sb3.QLearning and the gym env, step by step (by default
     they run through dgql_sb3.qlearning.fast, the same run on the gridworld's transition table: the same
     numbers, about 50 times faster)"""
+    reference_dqn: bool = False
+    """run DQN as SB3's DQN class (by default a subclass with a leaner greedy action, gradient step and
+    target update for one-hot gridworld observations: the same numbers, bit for bit, in less time)"""
     out: Path = Path("docs")
     """folder for the table, plot and JSON files"""
     quick: bool = False
@@ -222,7 +225,7 @@ def _record(
 
 
 def _make_dqn_class() -> type:
-    """SB3's DQN with a leaner greedy action for one ``Discrete`` observation at a time; the same actions.
+    """SB3's DQN, leaner for one-hot (``Discrete``) observations: the same actions and updates, bit for bit.
 
     ``DQN.predict`` goes through ``policy.predict``, which switches every module to eval mode, converts
     and one-hot encodes the observation and checks its shape on every call: most of the time of the
@@ -230,13 +233,36 @@ def _make_dqn_class() -> type:
     feeds the Q-network the same one-hot row (a row of an identity matrix, the same float32 values as
     ``F.one_hot(...).float()``) and takes the same argmax; between gradient steps (the parameters'
     versions unchanged) a state's greedy action is looked up instead of recomputed. Anything else (a
-    batch of observations, other spaces) goes to ``DQN.predict``.
+    batch of observations, other spaces) goes to ``DQN.predict``. The gradient step (``train``) and the
+    target's Polyak step (``_on_step``) do SB3's arithmetic without its per-step overheads, and the policy
+    skips SB3's train/eval mode switches, which change nothing in an MLP (``--reference-dqn`` runs SB3's
+    ``DQN`` itself; ``benchmarks/bench_study_dqn.py`` compares the two).
     """
     import torch as th
     from gymnasium import spaces
     from stable_baselines3 import DQN
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+    from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
+
+    modeless = (th.nn.Linear, th.nn.ReLU, th.nn.Tanh, th.nn.Sequential, th.nn.Flatten, FlattenExtractor, QNetwork,
+                DQNPolicy)  # fmt: skip
+
+    class ModelessPolicy(DQNPolicy):
+        """SB3's DQN ``MlpPolicy``, whose train/eval mode switch is skipped when no module depends on it.
+
+        SB3 switches the mode twice per env step (eval to act, train to learn), walking every module each
+        time; linear layers and ReLUs compute the same in both modes (no dropout, no batch norm).
+        """
+
+        def set_training_mode(self, mode: bool) -> None:
+            if getattr(self, "_modeless", False):
+                return  # every module computes the same in either mode
+            super().set_training_mode(mode)
+            self._modeless = all(isinstance(module, modeless) for module in self.modules())
 
     class DiscreteObservationDQN(DQN):
+        policy_aliases = {**DQN.policy_aliases, "MlpPolicy": ModelessPolicy}
+
         def _setup_model(self) -> None:
             super()._setup_model()
             self._one_hot = (
@@ -244,6 +270,11 @@ def _make_dqn_class() -> type:
             )
             self._greedy_cache: dict[int, np.ndarray] = {}
             self._greedy_cache_key: tuple[int, ...] = ()
+            self._polyak_pairs: tuple[list[th.Tensor], list[th.Tensor]] | None = None
+
+        def _excluded_save_params(self) -> list[str]:
+            return [*super()._excluded_save_params(), "_one_hot", "_greedy_cache", "_greedy_cache_key",
+                    "_polyak_pairs"]  # fmt: skip
 
         def predict(  # type: ignore[override]
             self,
@@ -267,6 +298,52 @@ def _make_dqn_class() -> type:
                     action = self.q_net.q_net(self._one_hot[cell : cell + 1]).argmax(dim=1).numpy()
                 self._greedy_cache[cell] = action
             return action.copy(), state
+
+        def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+            """``DQN.train``'s gradient steps, op for op (the same samples, targets, loss, clipping and Adam
+            step), without its per-call overheads: the observation preprocessing (a row of the identity
+            matrix is the one-hot vector) and the features extractor's flatten."""
+            if self._one_hot is None or self._vec_normalize_env is not None:
+                return super().train(gradient_steps, batch_size)
+            self.policy.set_training_mode(True)
+            self._update_learning_rate(self.policy.optimizer)
+            q_net, q_target, optimizer = self.q_net.q_net, self.q_net_target.q_net, self.policy.optimizer
+            parameters = list(self.policy.parameters())
+            losses = []
+            for _ in range(gradient_steps):
+                data = self.replay_buffer.sample(batch_size)  # type: ignore[union-attr]
+                discounts = data.discounts if data.discounts is not None else self.gamma
+                with th.no_grad():
+                    next_q = q_target(self._one_hot[data.next_observations.long().flatten()]).max(dim=1)[0]
+                    target = data.rewards + (1 - data.dones) * discounts * next_q.reshape(-1, 1)
+                current = th.gather(q_net(self._one_hot[data.observations.long().flatten()]), dim=1,
+                                    index=data.actions.long())  # fmt: skip
+                loss = th.nn.functional.smooth_l1_loss(current, target)
+                losses.append(loss.item())
+                optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
+                optimizer.step()
+            self._n_updates += gradient_steps
+            self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+            self.logger.record("train/loss", np.mean(losses))
+
+        def _on_step(self) -> None:
+            """``DQN._on_step`` with the target's Polyak update as two ``_foreach`` ops (the same arithmetic,
+            element by element, as ``polyak_update``'s per-tensor ``mul_`` and ``add``)."""
+            if self._one_hot is None or self.batch_norm_stats:
+                return super()._on_step()
+            self._n_calls += 1
+            if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
+                if self._polyak_pairs is None:
+                    self._polyak_pairs = ([p.data for p in self.q_net.parameters()],
+                                          [p.data for p in self.q_net_target.parameters()])  # fmt: skip
+                online, target = self._polyak_pairs
+                with th.no_grad():
+                    th._foreach_mul_(target, 1 - self.tau)
+                    th._foreach_add_(target, online, alpha=self.tau)
+            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+            self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
     return DiscreteObservationDQN
 
@@ -299,7 +376,12 @@ def train_one(job: Job, args: Args) -> RunResult:
     env = gym.make(env_id, demos=demos, **params.env_kwargs, **env_kwargs) if dgql else gym.make(env_id, **env_kwargs)
     budget = args.qlearning_budget if job.algorithm == "qlearning" else args.dqn_budget
     algorithm_kwargs = _algorithm_kwargs(params, budget, args)
-    algorithm_class = QLearning if job.algorithm == "qlearning" else _make_dqn_class()
+    if job.algorithm == "qlearning":
+        algorithm_class: type = QLearning
+    else:
+        from stable_baselines3 import DQN
+
+        algorithm_class = DQN if args.reference_dqn else _make_dqn_class()
     model = algorithm_class(params.policy, env, seed=job.seed, **algorithm_kwargs)
     curriculum = (
         CurriculumCallback(**{**(params.curriculum_kwargs or {}), "stage_check": job.stage_checks})
