@@ -8,9 +8,11 @@ export OMP_NUM_THREADS ?= 1
 setup:
 	bash scripts/setup.sh
 
-## the whole test suite (CI runs this)
+## the whole test suite (CI runs this), on TEST_WORKERS processes (pytest-xdist, one test file per process
+## at a time, so a file's shared fixtures are built once); TEST_WORKERS=0 runs it in this process
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 ## the suite without the robosuite tests
 test-fast:

@@ -27,3 +27,19 @@ def _robot_tests_are_marked(request):
     yield
     if not had_robosuite and "robosuite" in sys.modules and request.node.get_closest_marker("robot") is None:
         pytest.fail(f"{request.node.nodeid} imports robosuite: mark it @pytest.mark.robot")
+
+
+@pytest.fixture
+def one_ray_at_a_time(tmp_path_factory):
+    """Hold a lock shared by the suite's processes (``make test`` runs ``pytest -n 2``) while a test runs
+    its own local Ray: two local Ray clusters at once would compete for the 2 cores and see each
+    other's worker processes."""
+    import fcntl
+
+    lock = tmp_path_factory.getbasetemp().parent / "dgql-ray.lock"
+    with open(lock, "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -273,7 +273,7 @@ def test_held_out_scenes_are_no_demo_scenes() -> None:
             assert not demo_seeds & set(seeds)
 
 
-def test_ray_gives_the_same_result_files_as_the_pool(suite: Path, tmp_path: Path) -> None:
+def test_ray_gives_the_same_result_files_as_the_pool(suite: Path, tmp_path: Path, one_ray_at_a_time: None) -> None:
     pytest.importorskip("ray")
     # --ray-address local starts ray.init(num_cpus=2): a real local Ray, its tasks in Ray's worker processes.
     grasping.main(["--quick", "--seeds", "1", "--workers", "2", "--ray-address", "local", "--no-progress",

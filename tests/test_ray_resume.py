@@ -26,7 +26,7 @@ def _kill_task_once_a_checkpoint_reached_the_driver(checkpoints: Path, killed: l
         time.sleep(0.05)
 
 
-def test_a_job_killed_on_one_node_resumes_on_another_from_the_drivers_checkpoint(tmp_path):
+def test_a_job_killed_on_one_node_resumes_on_another_from_the_drivers_checkpoint(tmp_path, one_ray_at_a_time):
     ray = pytest.importorskip("ray")
     from dgql_sb3.experiments.grasping import PRESETS, Job
     from dgql_sb3.experiments.grasping.runners import run_ray
