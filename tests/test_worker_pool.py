@@ -125,8 +125,11 @@ def test_a_suite_job_whose_worker_is_killed_resumes_from_its_checkpoint(tmp_path
     driver = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               env={**os.environ, "MUJOCO_GL": "egl"})  # fmt: skip
     checkpoints = out / "jobs" / ".checkpoints" / "dgql__demos100__seed0"
+    from dgql_sb3.experiments.grasping.checkpoint import complete_checkpoints
+
     deadline = time.monotonic() + 300
-    while not (checkpoints.is_dir() and any(checkpoints.iterdir())) and time.monotonic() < deadline:
+    # a complete checkpoint (its state.json written last): a folder alone may be one being written
+    while not complete_checkpoints(checkpoints) and time.monotonic() < deadline:
         assert driver.poll() is None, driver.stdout.read() if driver.stdout else ""
         time.sleep(0.1)
     children = subprocess.run(["pgrep", "-P", str(driver.pid)], capture_output=True, text=True).stdout.split()
