@@ -800,7 +800,10 @@ def train_all(args: Args) -> list[RunResult]:
         for job in todo:
             report(train_one(job, args))
         return runs
-    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+    from dgql_sb3.experiments.pool import exit_when_orphaned
+
+    # a worker ends with the study: one of a killed study would go on training its run for nothing
+    with multiprocessing.get_context("spawn").Pool(args.workers, exit_when_orphaned, (os.getpid(),)) as pool:
         for run in pool.imap_unordered(_run, [(job, args) for job in todo]):
             report(run)
     return runs

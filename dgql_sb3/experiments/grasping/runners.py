@@ -1,4 +1,4 @@
-"""Where the jobs run: local spawned processes (one per job, :mod:`dgql_sb3.experiments.pool`), or Ray tasks.
+"""Where the jobs run: local spawned workers (job after job, :mod:`dgql_sb3.experiments.pool`), or Ray tasks.
 
 A local worker ends itself when the suite that started it is gone (:func:`exit_when_orphaned`); a
 killed worker ends only its job, which is retried once from its checkpoint.
