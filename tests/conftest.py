@@ -18,6 +18,13 @@ def line_demos(tmp_path):
     return gridworld_demo_set("DGQL/LineGrid-v0", env_kwargs={"length": 6}).save(tmp_path / "line6.npz")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _sb3_logs_in_pytests_temp(tmp_path_factory):
+    """SB3's ``learn()`` without TensorBoard makes a folder ``/tmp/SB3-<date>`` per call unless ``SB3_LOGDIR``
+    names one: the suite's (and its subprocesses') go into pytest's temporary folder instead."""
+    os.environ.setdefault("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3_logs")))
+
+
 @pytest.fixture(autouse=True)
 def _robot_tests_are_marked(request):
     """A test without the ``robot`` marker must not import robosuite (``make test-fast`` runs it without)."""
