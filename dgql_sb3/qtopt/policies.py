@@ -142,6 +142,16 @@ class ContinuousQNetwork(BaseModel):
         return self.q_from_parts(self.state_parts(self.features(obs)), actions)
 
 
+def refuse_flattened_images(features_extractor_class: type[BaseFeaturesExtractor] | None,
+                            observation_space: spaces.Space) -> None:  # fmt: skip
+    """Raise ``ValueError`` when an MLP policy (``FlattenExtractor``) is given image observations."""
+    if features_extractor_class is FlattenExtractor and has_image(observation_space):
+        raise ValueError(
+            f"MlpPolicy would flatten the image observations {observation_space} into an MLP's input; use "
+            "CnnPolicy for image ids (e.g. DGQL/BinGrasp-v0) and MlpPolicy for state ids (DGQL/BinGraspState-v0)"
+        )
+
+
 class QTOptPolicy(BasePolicy):
     """Critic and target critic of QT-Opt; the policy is ``argmax_a Q_1(s, a)`` by CEM.
 
@@ -195,11 +205,7 @@ class QTOptPolicy(BasePolicy):
         if n_critics < 1:
             raise ValueError(f"n_critics must be >= 1, got {n_critics}")
         validate_cem_settings(cem_samples, cem_elites, cem_iterations)
-        if features_extractor_class is FlattenExtractor and has_image(observation_space):
-            raise ValueError(
-                f"MlpPolicy would flatten the image observations {observation_space} into an MLP's input; use "
-                "CnnPolicy for image ids (e.g. DGQL/BinGrasp-v0) and MlpPolicy for state ids (DGQL/BinGraspState-v0)"
-            )
+        refuse_flattened_images(features_extractor_class, observation_space)
         super().__init__(
             observation_space,
             action_space,

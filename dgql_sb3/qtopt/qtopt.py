@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -17,7 +18,14 @@ from torch.nn import functional as F
 
 from dgql_sb3.pixel_buffer import PixelReplayBuffer
 from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, has_image, image_keys
-from dgql_sb3.qtopt.policies import CnnPolicy, ContinuousQNetwork, MlpPolicy, MultiInputPolicy, QTOptPolicy
+from dgql_sb3.qtopt.policies import (
+    CnnPolicy,
+    ContinuousQNetwork,
+    MlpPolicy,
+    MultiInputPolicy,
+    QTOptPolicy,
+    refuse_flattened_images,
+)
 
 SelfQTOpt = TypeVar("SelfQTOpt", bound="QTOpt")
 
@@ -179,6 +187,11 @@ class QTOpt(OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
+        # SB3 builds the replay buffer before the policy: a policy that cannot take these observations is
+        # refused first, before the buffer's memory check could report a less useful problem
+        default = inspect.signature(self.policy_class).parameters.get("features_extractor_class")
+        extractor = self.policy_kwargs.get("features_extractor_class", None if default is None else default.default)
+        refuse_flattened_images(extractor, self.observation_space)
         if self.replay_buffer_class is None and not self.optimize_memory_usage and has_image(self.observation_space):
             self.replay_buffer_class = PixelReplayBuffer
         super()._setup_model()
