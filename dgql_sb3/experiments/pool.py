@@ -170,6 +170,15 @@ def run_in_processes(
         else:
             on_done(job, None, JobFailed(message[1]))
 
+    def died(job: JobT, attempt: int, exitcode: int | None) -> None:
+        """A job whose worker died without a result: queued again (first), or reported."""
+        if attempt < retries:
+            if on_retry is not None:
+                on_retry(job, f"its worker died ({_describe(exitcode)})")
+            queue.appendleft((job, attempt + 1))
+        else:
+            on_done(job, None, WorkerDied(f"its worker died {attempt + 1} times (last: {_describe(exitcode)})"))
+
     def stop(_signum: int, _frame: Any) -> None:
         raise SystemExit(128 + _signum)
 
@@ -180,36 +189,21 @@ def run_in_processes(
             assign()
             ready = set(wait([w.conn for w in pool if w.job is not None] + [w.process.sentinel for w in pool]))
             for worker in list(pool):
-                if worker.job is not None and worker.message is None and worker.conn in ready:
+                dead = worker.process.sentinel in ready
+                if worker.job is not None and worker.message is None and (worker.conn in ready or dead):
                     try:
-                        worker.message = worker.conn.recv()
+                        if not dead or worker.conn.poll():
+                            worker.message = worker.conn.recv()
                     except EOFError:
                         pass  # the worker died before it could answer
-                if worker.process.sentinel in ready:
-                    if worker.job is not None and worker.message is None and worker.conn.poll():
-                        try:
-                            worker.message = worker.conn.recv()
-                        except EOFError:
-                            pass
-                    dead_job, attempt, exitcode = worker.job, worker.attempt, None
-                    if worker.message is not None:
-                        finish(worker)
-                        dead_job = None
-                    retire(worker)
-                    exitcode = worker.process.exitcode
-                    if dead_job is None:
-                        continue
-                    if attempt < retries:
-                        why = f"its worker died ({_describe(exitcode)})"
-                        if on_retry is not None:
-                            on_retry(dead_job, why)
-                        queue.appendleft((dead_job, attempt + 1))
-                    else:
-                        on_done(dead_job, None, WorkerDied(
-                            f"its worker died {attempt + 1} times (last: {_describe(exitcode)})"
-                        ))  # fmt: skip
-                elif worker.message is not None:
+                job, attempt = worker.job, worker.attempt
+                if worker.message is not None:
                     finish(worker)
+                    job = None
+                if dead:
+                    retire(worker)
+                    if job is not None:
+                        died(job, attempt, worker.process.exitcode)
         for worker in pool:  # every job is done: the idle workers end
             try:
                 worker.conn.send(None)
