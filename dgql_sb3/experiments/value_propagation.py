@@ -271,10 +271,14 @@ def _make_dqn_class() -> type:
             self._greedy_cache: dict[int, np.ndarray] = {}
             self._greedy_cache_key: tuple[int, ...] = ()
             self._polyak_pairs: tuple[list[th.Tensor], list[th.Tensor]] | None = None
+            # the parameters, listed once (``Module.parameters()`` walks every module on each call); the
+            # optimizer and ``load_state_dict`` update these tensors in place
+            self._q_parameters = list(self.q_net.parameters())
+            self._all_parameters = list(self.policy.parameters())
 
         def _excluded_save_params(self) -> list[str]:
             return [*super()._excluded_save_params(), "_one_hot", "_greedy_cache", "_greedy_cache_key",
-                    "_polyak_pairs"]  # fmt: skip
+                    "_polyak_pairs", "_q_parameters", "_all_parameters"]  # fmt: skip
 
         def predict(  # type: ignore[override]
             self,
@@ -288,7 +292,7 @@ def _make_dqn_class() -> type:
             # DQN.predict draws from the global generator: the same draw keeps the same run.
             if not deterministic and np.random.rand() < self.exploration_rate:  # noqa: NPY002
                 return np.array([self.action_space.sample()]), state
-            key = tuple(p._version for p in self.q_net.parameters())
+            key = tuple(p._version for p in self._q_parameters)
             if key != self._greedy_cache_key:
                 self._greedy_cache, self._greedy_cache_key = {}, key
             cell = int(observation[0])
@@ -308,7 +312,7 @@ def _make_dqn_class() -> type:
             self.policy.set_training_mode(True)
             self._update_learning_rate(self.policy.optimizer)
             q_net, q_target, optimizer = self.q_net.q_net, self.q_net_target.q_net, self.policy.optimizer
-            parameters = list(self.policy.parameters())
+            parameters = self._all_parameters
             losses = []
             for _ in range(gradient_steps):
                 data = self.replay_buffer.sample(batch_size)  # type: ignore[union-attr]
