@@ -270,11 +270,12 @@ def _make_dqn_class() -> type:
             )
             self._greedy_cache: dict[int, np.ndarray] = {}
             self._greedy_cache_key: tuple[int, ...] = ()
-            self._polyak_pairs: tuple[list[th.Tensor], list[th.Tensor]] | None = None
             # the parameters, listed once (``Module.parameters()`` walks every module on each call); the
             # optimizer and ``load_state_dict`` update these tensors in place
             self._q_parameters = list(self.q_net.parameters())
             self._all_parameters = list(self.policy.parameters())
+            self._polyak_pairs = ([p.data for p in self._q_parameters],
+                                  [p.data for p in self.q_net_target.parameters()])  # fmt: skip
 
         def _excluded_save_params(self) -> list[str]:
             return [*super()._excluded_save_params(), "_one_hot", "_greedy_cache", "_greedy_cache_key",
@@ -339,9 +340,6 @@ def _make_dqn_class() -> type:
                 return super()._on_step()
             self._n_calls += 1
             if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
-                if self._polyak_pairs is None:
-                    self._polyak_pairs = ([p.data for p in self.q_net.parameters()],
-                                          [p.data for p in self.q_net_target.parameters()])  # fmt: skip
                 online, target = self._polyak_pairs
                 with th.no_grad():
                     th._foreach_mul_(target, 1 - self.tau)
