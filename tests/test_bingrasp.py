@@ -80,7 +80,7 @@ def test_import_does_not_load_robosuite():
 
 def test_registered_ids():
     assert set(BINGRASP_IDS) <= set(gym.registry)
-    ignored = ("observation", "image_size", "render_detail", "time_limit", "object_centric")  # observations only
+    ignored = ("observation", "image_size", "render_detail", "time_limit", "object_centric", "proprioception")
     assert BinGraspEnv.DEMO_IGNORED_KWARGS == ignored
     assert "arm_drive" not in BinGraspEnv.DEMO_IGNORED_KWARGS  # the drive is the dynamics
 
@@ -225,6 +225,37 @@ def test_object_centric_features_describe_the_object_under_the_gripper(demos_100
     with pytest.raises(ValueError, match="needs observation='state'"):
         BinGraspEnv(observation="image", object_centric=True)
     for closing in (env, plain, replay):
+        closing.close()
+
+
+def test_proprioception_puts_the_grippers_state_beside_the_frame_and_replays_the_demos():
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = BinGraspEnv(observation="image", image_size=32, proprioception=True)
+    state = BinGraspEnv(observation="state")
+    obs, _ = env.reset(seed=4)
+    base, _ = state.reset(seed=4)
+    assert set(obs) == {"image", "proprio"} and obs["image"].shape == (32, 32, 3) and obs["proprio"].shape == (8,)
+    assert env.observation_space.contains(obs)
+    # the state id's first 8 features (grip, yaw, fingers, command), scaled
+    from dgql_envs.bingrasp.env import FINGERS_OPEN, WORKSPACE_HIGH, WORKSPACE_LOW
+
+    centre, half = (WORKSPACE_HIGH + WORKSPACE_LOW) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+    np.testing.assert_allclose(obs["proprio"][:3], (base[:3] - centre) / half, atol=1e-5)
+    np.testing.assert_allclose(obs["proprio"][3:5], base[3:5], atol=1e-6)
+    np.testing.assert_allclose(obs["proprio"][5:7], base[5:7] / FINGERS_OPEN[0], atol=1e-5)
+    close = np.array([0, 0, 0, 0, 1, -1], np.float32)
+    assert env.step(close)[0]["proprio"][7] == 1.0 and state.step(close)[0][7] == 1.0
+    sb3_check_env(env, warn=False)
+    with pytest.raises(ValueError, match="needs observation='image'"):
+        BinGraspEnv(observation="state", proprioception=True)
+    with pytest.raises(ValueError, match="proprioception must be True or False"):
+        BinGraspEnv(observation="image", proprioception="yes")
+    # observations only: the curriculum's replay runs under it (the dynamics are the same)
+    replay = gym.make("DGQL/BinGraspReplay-v0", proprioception=True, image_size=32, curriculum_stage=10)
+    obs, _ = replay.reset(seed=0)
+    assert obs["image"].shape == (32, 32, 3) and obs["proprio"].shape == (8,)
+    for closing in (env, state, replay):
         closing.close()
 
 

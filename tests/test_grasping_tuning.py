@@ -182,3 +182,21 @@ def test_a_guide_variant_can_change_its_learner_apart_from_its_clone(tmp_path: P
     with pytest.raises(ValueError, match="only \\['guide'\\] have a learner"):
         grasping_tuning.write_variant_hyperparams(tmp_path / "dgql", "dgql", QUICK, ("learner.gamma=0.95",))
     assert not (tmp_path / "dgql").exists()  # all or nothing
+
+
+def test_an_observation_variant_changes_what_every_method_sees() -> None:
+    """``--observation`` sets an env kwarg in every entry the suite reads, so the comparison stays fair."""
+    pixels = grasping.PRESETS["pixels"]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "hyperparams"
+        grasping_tuning.write_variant_hyperparams(folder, "dgql", pixels, ("policy=MultiInputPolicy",),
+                                                  ("proprioception=true",))  # fmt: skip
+        assert grasping.observation_kwargs(pixels, folder) == {"proprioception": True}
+        qtopt = yaml.safe_load((folder / "qtopt.yml").read_text())
+        assert qtopt[pixels.replay_id]["policy"] == "MultiInputPolicy"  # the method's own entry only
+        assert qtopt[pixels.plain_id]["policy"] == "CnnPolicy"
+        for algo in ("bc", "awac", "cql_qtopt"):
+            entry = yaml.safe_load((folder / f"{algo}.yml").read_text())[pixels.plain_id]
+            assert entry["env_kwargs"]["proprioception"] is True

@@ -172,6 +172,23 @@ def test_pixel_encoder_runs_once_per_observation_for_acting_and_for_the_targets_
 
 
 @pytest.mark.robot
+def test_qtopt_learns_from_the_frame_and_the_grippers_state_of_the_image_id() -> None:
+    env = gym.make("DGQL/BinGraspReplay-v0", proprioception=True, image_size=32, curriculum_stage=20, num_stages=25)
+    model = QTOpt("MultiInputPolicy", env, seed=0, learning_starts=20, batch_size=8, buffer_size=500,
+                  augmentation_pad=2, policy_kwargs=dict(TINY))  # fmt: skip
+    model.learn(30)
+    encoder = model.q_net.features_extractor
+    assert isinstance(encoder, PixelEncoder) and encoder.vector_keys == ["proprio"]
+    assert encoder.features_dim == 8 + 8  # the trunk's 8 and the 8 proprioceptive inputs
+    assert isinstance(model.replay_buffer, PixelReplayBuffer)
+    assert model.replay_buffer.frames.dtype == np.uint8 and model.replay_buffer.vectors["proprio"].dtype == np.float32
+    obs, _ = env.reset(seed=1)
+    action, _ = model.predict(obs, deterministic=True)
+    assert model.action_space.contains(action)
+    env.close()
+
+
+@pytest.mark.robot
 def test_pixel_buffer_matches_sb3s_replay_buffer_on_a_real_rollout_with_time_outs() -> None:
     """Every transition SB3's two-frame buffer stores, the one-frame buffer gives back (time limit 4)."""
     model = QTOpt("CnnPolicy", gym.make(IMAGE_ID, time_limit=4), seed=1, learning_starts=10**6, buffer_size=200,

@@ -66,6 +66,8 @@ _SHAPES = ("box", "cylinder", "ball")
 #: Features ``object_centric=True`` appends: relative position, quaternion, shape one-hot, size.
 OBJECT_CENTRIC_SIZE = 3 + 4 + len(_SHAPES) + 3
 _RENDER_DETAILS = ("collision", "visual")
+#: Size of ``proprioception=True``'s ``"proprio"`` entry: grip position (3), yaw sin/cos (2), fingers (2), command (1).
+PROPRIO_SIZE = 8
 
 
 #: Envs holding a GL renderer now, closed by an exit hook (see :func:`_close_renderers_at_exit`).
@@ -142,6 +144,13 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     default) draws the robot's collision shapes in flat colours (fast on a CPU rasteriser);
     ``"visual"`` draws robosuite's full visual meshes (slow).
 
+    ``proprioception=True`` (image only) makes the observation a ``Dict``: ``"image"`` (the frame
+    above) and ``"proprio"``, ``Box(-inf, inf, (8,), float32)``: what the robot knows of itself,
+    the first 8 state features below scaled to about ``[-1, 1]`` (grip position relative to the
+    workspace box's centre over its half-size (3), yaw ``sin``/``cos`` (2), finger joints over their
+    open position (2), the gripper command (1)). QT-Opt's critic gets the gripper's state this
+    way; from the camera the fingers are a few pixels and the hand hides the object at the grasp.
+
     ``observation="state"`` (``DGQL/BinGraspState-v0``): ``Box(-inf, inf, (50,), float32)``: grip
     point position (3), ``sin``/``cos`` of the gripper yaw (2), finger joint positions (2), the
     gripper command (1: 0 after a reset, then +1 closed / -1 open), then per object its position (3)
@@ -181,6 +190,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``render_detail``: ``"collision"`` or ``"visual"`` (see above).
     * ``time_limit``: steps per episode (default 100; the scripted expert needs about 40).
     * ``object_centric``: state observations only: append the nearest object's block (see above).
+    * ``proprioception``: image observations only: a ``Dict`` of the frame and the gripper's state (above).
     * ``render_mode``: ``"rgb_array"``: :meth:`render` returns the camera image at 256 px.
     * ``arm_drive``: ``"weld"`` (default): the grip target is a mocap body welded to the gripper;
       MuJoCo's constraint solver moves the hand, gravity compensation and a soft spring to the
@@ -198,13 +208,14 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Version History
     * v0: initial version (robosuite's OSC, dynamics ``bingrasp-robosuite-osc-1`` without a tag);
       then the weld drive as default (dynamics ``bingrasp-weld-1``), demo sets re-recorded.
+      Later: ``proprioception=True`` (a ``Dict`` of the frame and the gripper's state; same dynamics).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     #: Constructor kwargs that do not change the dynamics: demos recorded with one value replay with any
     #: (replayed steps do not count towards ``time_limit``).
     DEMO_IGNORED_KWARGS: ClassVar[tuple[str, ...]] = (
-        "observation", "image_size", "render_detail", "time_limit", "object_centric",
+        "observation", "image_size", "render_detail", "time_limit", "object_centric", "proprioception",
     )  # fmt: skip
     render_size: ClassVar[int] = 256
 
@@ -217,6 +228,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
         arm_drive: str = "weld",
         object_centric: bool = False,
+        proprioception: bool = False,
     ) -> None:
         if observation not in _OBSERVATIONS:
             raise ValueError(f"observation must be one of {_OBSERVATIONS}, got {observation!r}")
@@ -224,6 +236,12 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"object_centric must be True or False, got {object_centric!r}")
         if object_centric and observation != "state":
             raise ValueError("object_centric=True adds state features: it needs observation='state'")
+        if not isinstance(proprioception, (bool, np.bool_)):
+            raise ValueError(f"proprioception must be True or False, got {proprioception!r}")
+        if proprioception and observation != "image":
+            raise ValueError(
+                "proprioception=True adds the gripper's state beside the frame: it needs observation='image'"
+            )
         if render_detail not in _RENDER_DETAILS:
             raise ValueError(f"render_detail must be one of {_RENDER_DETAILS}, got {render_detail!r}")
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 640:
@@ -236,6 +254,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.observation_type = observation
         self.object_centric = bool(object_centric)
+        self.proprioception = bool(proprioception)
         self.image_size = int(image_size)
         self.render_detail = render_detail
         self.time_limit = int(time_limit)
@@ -271,7 +290,10 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
         if observation == "image":
-            self.observation_space = spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)
+            image_space = spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)
+            self.observation_space = image_space if not proprioception else spaces.Dict(
+                {"image": image_space, "proprio": spaces.Box(-np.inf, np.inf, shape=(PROPRIO_SIZE,), dtype=np.float32)}
+            )  # type: ignore[assignment]
         else:
             size = 8 + 7 * len(OBJECT_SPECS) + (OBJECT_CENTRIC_SIZE if object_centric else 0)
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
@@ -484,6 +506,8 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
         info = {"is_success": bool(lifted.any()), "num_lifted": int(lifted.sum()), "sim_unstable": False}
         if self.observation_type == "image":
             observation = self._render_camera(self.image_size)
+            if self.proprioception:
+                observation = {"image": observation, "proprio": self.proprio_vector()}  # type: ignore[assignment]
         else:
             observation = self.state_vector()
         self._last_observation = observation
@@ -567,6 +591,16 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
             parts += [data.xpos[body] - data.site_xpos[self._grip_site], data.xquat[body],
                       [float(spec.kind == kind) for kind in _SHAPES], (*spec.size, 0.0, 0.0)[:3]]  # fmt: skip
         return np.concatenate(parts).astype(np.float32)
+
+    def proprio_vector(self) -> np.ndarray:
+        """The ``"proprio"`` entry of ``proprioception=True`` (see the class docstring)."""
+        data = self._data
+        yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
+        centre, half = (WORKSPACE_HIGH + WORKSPACE_LOW) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+        return np.concatenate([
+            (data.site_xpos[self._grip_site] - centre) / half, [np.sin(yaw), np.cos(yaw)],
+            data.qpos[self._finger_qpos] / FINGERS_OPEN[0], data.userdata[_GRIP_COMMAND : _GRIP_COMMAND + 1],
+        ]).astype(np.float32)  # fmt: skip
 
     def _render_camera(self, size: int) -> np.ndarray:
         return self._draw(size).copy()

@@ -21,8 +21,11 @@ items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs=
 and, for the methods with a curriculum, ``curriculum.KEY=VALUE`` for its ``CurriculumCallback``
 (``dgql`` and ``sac``: in their own entry; ``guide``: in DGQL's Replay-id entry, which its curriculum
 reads): ``--method guide --variant gate-relative --set curriculum.gate=relative`` runs the guide with
-JSRL's relative gate. The guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose
-entry is ``qtopt.yml``'s plain one): ``--method guide --variant learner-gamma0.95 --set learner.gamma=0.95``.
+JSRL's relative gate. ``--observation KEY=VALUE`` items change the observation of *every* method (an
+env kwarg in each entry the suite reads; a variant's ``--set`` may not), e.g. ``--preset pixels
+--method dgql --variant proprio --observation proprioception=true --set policy=MultiInputPolicy``. The
+guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose entry is ``qtopt.yml``'s
+plain one): ``--method guide --variant learner-gamma0.95 --set learner.gamma=0.95``.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ class Args:
     method: str = "bc"
     variant: str = "default"
     set: tuple[str, ...] = ()
+    observation: tuple[str, ...] = ()
     preset: str = "cpu"
     quick: bool = False
     condition: str = "demos100"
@@ -82,7 +86,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
                         help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs, "
                              "curriculum.KEY=VALUE for its curriculum callback, learner.KEY=VALUE for the "
                              "guide's QT-Opt learner)")  # fmt: skip
-    parser.add_argument("--preset", choices=("cpu", "paper"), default=defaults.preset, help="the suite's preset")
+    parser.add_argument("--observation", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="env kwargs of the observation, set in every method's entry (the comparison's "
+                             "observation changes with them: all methods see the same)")  # fmt: skip
+    parser.add_argument("--preset", choices=("cpu", "pixels", "paper"), default=defaults.preset,
+                        help="the suite's preset")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="the suite's tiny test preset (needs --out)")
     parser.add_argument("--condition", choices=grasping.CONDITIONS, default=defaults.condition,
                         help="the demo set (condition of the suite) to tune on")  # fmt: skip
@@ -101,14 +109,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
     grasping.add_checkpoint_argument(parser, defaults.checkpoint_every)
     parsed = vars(parser.parse_args(argv))
     seed_list = grasping.checked_seed_list(parser, parsed["seed_list"])
-    args = Args(**{**parsed, "set": tuple(parsed["set"]), "seed_list": seed_list})
+    args = Args(**{**parsed, "set": tuple(parsed["set"]), "observation": tuple(parsed["observation"]),
+                   "seed_list": seed_list})  # fmt: skip
     if args.quick and parsed["out"] == defaults.out:
         parser.error("--quick needs --out (its numbers are not results to keep in docs/)")
     if args.seeds < 1 or args.workers < 1 or (args.scenes is not None and args.scenes < 1):
         parser.error("--seeds, --workers and --scenes must be >= 1")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be >= 1")
-    if args.variant == "default" and args.set:
+    if args.variant == "default" and (args.set or args.observation):
         parser.error("the variant 'default' is the YAML as it is: name a variant for --set items")
     if not args.variant or "/" in args.variant or args.variant.startswith("."):
         parser.error(f"--variant must be a plain folder name, got {args.variant!r}")
@@ -124,8 +133,11 @@ def validation_seeds(preset: grasping.Preset, start: int, count: int) -> list[in
     return seeds
 
 
-def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset, items: tuple[str, ...]) -> None:
+def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset, items: tuple[str, ...],
+                              observation: tuple[str, ...] = ()) -> None:  # fmt: skip
     """``hyperparams/*.yml`` copied into ``folder``, the method's own entry changed by ``items`` (all or nothing).
+
+    ``observation``: ``KEY=VALUE`` env kwargs set in every entry the suite reads for ``preset`` first.
 
     Raises:
         ValueError: an item is not ``KEY=VALUE``, or the variant changes the observation of the comparison.
@@ -148,6 +160,13 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
                 continue
             target = CURRICULUM_ENTRIES[method] if item in curriculum else grasping.METHOD_ENTRIES[method][0]
             targets.setdefault(target, []).append(item)
+        entries_read = sorted({entry for entries in grasping.METHOD_ENTRIES.values() for entry in entries})
+        for algo, which in entries_read if observation else ():
+            path, env_id = tmp / f"{algo}.yml", preset.plain_id if which == "plain" else preset.replay_id
+            entries = yaml.safe_load(path.read_text()) if path.is_file() else {}
+            if env_id in entries:
+                entries[env_id] = apply_overrides(entries[env_id], [f"env_kwargs.{item}" for item in observation])
+                path.write_text(yaml.safe_dump(entries, sort_keys=False))
         for (algo, which), changes in targets.items():
             env_id = preset.plain_id if which == "plain" else preset.replay_id
             path = tmp / f"{algo}.yml"
@@ -253,12 +272,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     seeds = validation_seeds(preset, args.scene_start, args.scenes or preset.true_start_episodes)
     folder = args.out / args.method / args.variant
     variant = {"method": args.method, "variant": args.variant, "set": list(args.set), "condition": args.condition}
+    if args.observation:
+        variant["observation"] = list(args.observation)
     record = folder / "variant.json"
     if record.is_file() and json.loads(record.read_text()) != variant:
         raise SystemExit(f"{record} is the variant {json.loads(record.read_text())}, not {variant}: "
                          "give these --set items another --variant name (or delete the folder)")  # fmt: skip
     if not record.is_file():
-        write_variant_hyperparams(folder / "hyperparams", args.method, preset, args.set)
+        write_variant_hyperparams(folder / "hyperparams", args.method, preset, args.set, args.observation)
         write_json_atomically(record, variant)
     yaml_folder = folder / "hyperparams"
     seed_list = range(args.seeds) if args.seed_list is None else sorted(args.seed_list)

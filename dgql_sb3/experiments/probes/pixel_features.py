@@ -1,0 +1,203 @@
+"""Pixel probe: what a 64 px frame of ``DGQL/BinGrasp-v0`` tells an encoder about the grasp.
+
+``python -m dgql_sb3.experiments.probes.pixel_features [--scenes 100] [--rollouts 3] [--steps 4000]
+[--encoders default finer] [--out docs/grasping/pixels/probes]``
+
+The pixel DGQL job moves its curriculum several times slower than the state one. A grasp needs the
+object's position relative to the gripper to ~1 cm and the gripper's state (open, closed, closing);
+from the over-the-shoulder camera an object is a few pixels wide and the hand hides it at the grasp.
+This probe asks, without RL, whether the learner's encoder *can* read those inputs from a frame:
+
+1. **Frames**: on the scenes of the shipped 100-demo set, each demo's actions are executed from its
+   scene with Gaussian noise (std ``0, 0.3, 0.6`` on ``dx, dy, dz, dyaw``, one rollout per level, the
+   grip flipped on 10% of the noisy steps), so the frames cover the demos' states and states near
+   them. Each frame is stored with the state id's features of that moment (grip position, finger
+   opening, grip command, the nearest object's position relative to the grip point, its height).
+2. **Regression**: the QT-Opt pixel encoder (:class:`dgql_sb3.qtopt.encoders.PixelEncoder`, with
+   the recommended entry's random shifts) plus a linear head is trained to predict the standardized
+   features (MSE, Adam) on the frames of the first 80% of scenes and tested on the rest.
+
+The table gives, per feature, the test RMSE in the feature's units and ``R^2`` (1 = read exactly,
+0 = no better than the mean). Frames are cached in ``OUT/pixel_features_frames.npz``; the table
+goes to stdout and ``OUT/pixel_features.md``, the numbers to ``OUT/pixel_features.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from torch import nn
+
+import dgql_envs
+from dgql_envs.bingrasp import BinGraspEnv
+from dgql_envs.demos import load_demos
+from dgql_sb3.qtopt.encoders import DEFAULT_CONV_LAYERS, PixelEncoder, RandomShiftsAug
+
+#: Feature names and their slice of the object-centric state vector (``BinGraspEnv.state_vector``).
+FEATURES: tuple[tuple[str, int, str], ...] = (
+    ("grip x", 0, "m"), ("grip y", 1, "m"), ("grip z", 2, "m"),
+    ("finger joint", 5, "m"), ("grip command", 7, "+-1"),
+    ("object dx", 50, "m"), ("object dy", 51, "m"), ("object dz", 52, "m"),
+)  # fmt: skip
+#: Encoder variants: ``(conv_layers, trunk_dim)``.
+ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int]] = {
+    "default": (DEFAULT_CONV_LAYERS, 64),
+    "finer": (((32, 3, 2), (32, 3, 2), (32, 3, 1)), 64),
+}
+NOISES = (0.0, 0.3, 0.6)
+
+
+@dataclass
+class Args:
+    scenes: int
+    rollouts: int
+    steps: int
+    batch_size: int
+    learning_rate: float
+    pad: int
+    encoders: list[str]
+    seed: int
+    out: Path
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=int, default=100, help="demo scenes used (of the shipped 100)")
+    parser.add_argument("--rollouts", type=int, default=3, choices=(1, 2, 3), help="noise levels per scene")
+    parser.add_argument("--steps", type=int, default=4000, help="gradient steps per encoder")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--pad", type=int, default=4, help="random-shift pad during training (0: none)")
+    parser.add_argument("--encoders", nargs="+", default=["default"], choices=sorted(ENCODERS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("docs/grasping/pixels/probes"))
+    ns = parser.parse_args(argv)
+    if not 5 <= ns.scenes <= 100:
+        parser.error(f"--scenes must be in [5, 100], got {ns.scenes}")
+    return Args(**vars(ns))
+
+
+def features(env: BinGraspEnv) -> np.ndarray:
+    """The probe's targets at this moment: the object-centric state features listed in ``FEATURES``."""
+    object_centric, env.object_centric = env.object_centric, True
+    try:
+        state = env.state_vector()
+    finally:
+        env.object_centric = object_centric
+    return state[[index for _, index, _ in FEATURES]]
+
+
+def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frames ``(N, 64, 64, 3) uint8``, their features ``(N, F)`` and scene index ``(N,)``, cached."""
+    cache = args.out / "pixel_features_frames.npz"
+    if cache.exists():
+        with np.load(cache) as data:
+            if int(data["scenes"]) == args.scenes and int(data["rollouts"]) == args.rollouts:
+                return data["frames"], data["features"], data["scene"]
+    demos = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).demos[: args.scenes]
+    env = BinGraspEnv(observation="image")
+    rng = np.random.default_rng(args.seed)
+    frames: list[np.ndarray] = []
+    targets: list[np.ndarray] = []
+    scene: list[int] = []
+
+    def keep(obs: np.ndarray, index: int) -> None:
+        frames.append(obs)
+        targets.append(features(env))
+        scene.append(index)
+
+    for index, demo in enumerate(demos):
+        for sigma in NOISES[: args.rollouts]:
+            obs, _ = env.reset(seed=demo.reset_seed)
+            keep(obs, index)
+            for action in demo.actions:
+                executed = np.array(action, dtype=np.float32)
+                if sigma > 0:
+                    executed[:4] += rng.normal(0.0, sigma, 4)
+                    if rng.random() < 0.1:
+                        executed[4] = -executed[4]
+                executed[5] = -1.0  # never terminate: the frames after the demo's end are kept too
+                obs, _, terminated, truncated, _ = env.step(np.clip(executed, -1, 1))
+                if terminated or truncated:
+                    break
+                keep(obs, index)
+    env.close()
+    result = np.stack(frames), np.stack(targets).astype(np.float32), np.array(scene)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=args.out, suffix=".npz", delete=False) as handle:
+        np.savez_compressed(handle, frames=result[0], features=result[1], scene=result[2],
+                            scenes=args.scenes, rollouts=args.rollouts)  # fmt: skip
+    os.replace(handle.name, cache)
+    return result
+
+
+def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarray, args: Args) -> dict[str, Any]:
+    """Train encoder ``name`` + a linear head on the ``train`` rows; test RMSE and R^2 per feature on the rest."""
+    th.manual_seed(args.seed)
+    conv_layers, trunk_dim = ENCODERS[name]
+    encoder = PixelEncoder(spaces.Box(0, 255, (3, 64, 64), np.uint8), conv_layers=conv_layers, trunk_dim=trunk_dim)
+    model = nn.Sequential(encoder, nn.Linear(encoder.features_dim, targets.shape[1]))
+    optimizer = th.optim.Adam(model.parameters(), lr=args.learning_rate)
+    mean, std = targets[train].mean(0), targets[train].std(0) + 1e-6
+    images = th.from_numpy(frames).permute(0, 3, 1, 2)  # (N, C, H, W) uint8, channels-last memory
+    scaled = th.from_numpy((targets - mean) / std)
+    aug = RandomShiftsAug(args.pad)
+    train_rows = np.flatnonzero(train)
+    rng = np.random.default_rng(args.seed)
+    start = time.process_time()
+    for _ in range(args.steps):
+        rows = th.from_numpy(rng.choice(train_rows, args.batch_size))
+        loss = ((model(aug(images[rows])) - scaled[rows]) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    cpu_s = time.process_time() - start
+    test_rows = th.from_numpy(np.flatnonzero(~train))
+    with th.no_grad():
+        predicted = th.cat([model(images[chunk]) for chunk in test_rows.split(512)]).numpy() * std + mean
+    truth = targets[~train]
+    rmse = np.sqrt(((predicted - truth) ** 2).mean(0))
+    r2 = 1.0 - ((predicted - truth) ** 2).mean(0) / truth.var(0)
+    result: dict[str, Any] = {"encoder": name, "cpu_s": round(cpu_s, 1), "train_loss": loss.item()}
+    for (feature, _, _), error, score, spread in zip(FEATURES, rmse, r2, truth.std(0)):
+        result[feature] = {"rmse": float(error), "r2": float(score), "std": float(spread)}
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    th.set_num_threads(1)
+    start = time.perf_counter()
+    frames, targets, scene = collect(args)
+    print(f"{len(frames)} frames from {args.scenes} scenes in {time.perf_counter() - start:.0f} s")
+    train = scene < int(round(0.8 * args.scenes))
+    results = [regress(name, frames, targets, train, args) for name in args.encoders]
+    lines = [f"{len(frames)} frames ({int(train.sum())} train / {int((~train).sum())} test, split by scene); "
+             f"{args.steps} steps of batch {args.batch_size}, lr {args.learning_rate}, shift pad {args.pad}", "",
+             "| feature | unit | std | "
+             + " | ".join(f"{r['encoder']} RMSE | {r['encoder']} R^2" for r in results) + " |",
+             "|---|---|---|" + "---|---|" * len(results)]  # fmt: skip
+    for feature, _, unit in FEATURES:
+        cells = " | ".join(f"{r[feature]['rmse']:.4f} | {r[feature]['r2']:.2f}" for r in results)
+        lines.append(f"| {feature} | {unit} | {results[0][feature]['std']:.4f} | {cells} |")
+    lines.append("")
+    lines.append("CPU-s per encoder: " + ", ".join(f"{r['encoder']} {r['cpu_s']}" for r in results))
+    table = "\n".join(lines)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "pixel_features.md").write_text(table + "\n")
+    (args.out / "pixel_features.json").write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
