@@ -3,7 +3,7 @@ PY := .venv/bin/python
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup test test-fast lint study demos bench
+.PHONY: setup test test-fast lint study study-dqn demos bench
 
 setup:
 	bash scripts/setup.sh
@@ -22,10 +22,14 @@ lint:
 	$(PY) -m ruff check dgql_envs dgql_sb3 tests benchmarks
 	$(PY) -m mypy
 
-## the main job: DGQL vs Q-learning and vs DQN on the gridworlds, both stage checks, 5 seeds;
-## writes docs/value_propagation.{md,png,json} and docs/value_propagation_summary.json (`--full` for DQN on every layout)
+## the main job, the paper's Figure 1: DGQL vs Q-learning on the four gridworlds, both stage checks, 5 seeds;
+## writes docs/value_propagation.{md,png,json} and docs/value_propagation_summary.json
 study: setup
 	$(PY) -m dgql_sb3.experiments.value_propagation
+
+## the same study with DQN as the base algorithm, on the three shipped layouts (~25 minutes here)
+study-dqn: setup
+	$(PY) -m dgql_sb3.experiments.value_propagation --algorithms dqn --out docs/value_propagation_dqn
 
 ## regenerate the shipped gridworld demos
 demos:

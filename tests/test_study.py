@@ -44,7 +44,7 @@ def _check_summary_schema(entries):
 def test_quick_study_writes_table_plot_data_and_summary(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "dgql_sb3.experiments.value_propagation", "--quick", "--workers", "1",
-         "--out", str(tmp_path)],
+         "--algorithms", "qlearning", "dqn", "--out", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
@@ -78,6 +78,14 @@ def test_quick_study_writes_table_plot_data_and_summary(tmp_path):
 
 def test_shipped_summary_follows_the_schema():
     _check_summary_schema(json.loads((ROOT / "docs" / "value_propagation_summary.json").read_text()))
+    _check_summary_schema(json.loads((ROOT / "docs" / "value_propagation_dqn" / "value_propagation_summary.json").read_text()))
+
+
+def test_the_default_study_is_the_papers_figure_1_and_dqn_is_its_own_job():
+    """``make study`` (the README's first command) runs Q-learning only; ``make study-dqn`` the DQN rows."""
+    assert parse_args([]).algorithms == ("qlearning",)
+    makefile = (ROOT / "Makefile").read_text()
+    assert "value_propagation --algorithms dqn --out docs/value_propagation_dqn" in makefile
 
 
 def _run(algorithm, checks, seed, success, replay, evals=None):

@@ -8,11 +8,13 @@ episodes). Every hyperparameter comes from ``hyperparams/qlearning.yml`` and ``h
 (plain ids for the baselines, ``...Replay-v0`` ids for DGQL, whose ``CurriculumCallback`` entry
 gives beta, the evaluation schedule and the window); the script adds only the study's budgets.
 
-Run: ``python -m dgql_sb3.experiments.value_propagation`` (``make study``; Q-learning on all four
-layouts, DQN on the three shipped ones, 5 seeds; DQN's gradient steps are most of its time, the
-Q-learning baselines' 200,000 steps run through :mod:`dgql_sb3.qlearning.fast`, which gives the same
-numbers as :class:`dgql_sb3.QLearning` stepping the env, ``--reference-qlearning``); ``--full`` adds
-DQN on the 40-cell line grid. ``--quick`` is a smoke run. Writes, under ``--out``:
+Run: ``python -m dgql_sb3.experiments.value_propagation`` (``make study``: the paper's Figure 1, Q-learning
+on all four layouts, 5 seeds; the Q-learning baselines' 200,000 steps run through
+:mod:`dgql_sb3.qlearning.fast`, which gives the same numbers as :class:`dgql_sb3.QLearning` stepping the
+env, ``--reference-qlearning``). ``--algorithms dqn --out docs/value_propagation_dqn`` (``make study-dqn``)
+runs DQN on the three shipped layouts, whose gradient steps take most of its ~25 minutes here; ``--full``
+adds DQN on the 40-cell line grid; ``--algorithms qlearning dqn`` runs both into one table. ``--quick``
+is a smoke run. Writes, under ``--out``:
 
 - ``value_propagation.md``: env steps to success >= 0.8 from the true start, every env step
   counted in one total (policy steps + replayed steps + stage-evaluation steps) with its parts, and
@@ -59,8 +61,10 @@ class Args:
     layouts: tuple[str, ...] = (*SHIPPED_LAYOUTS, "DGQL/LineGrid-v0:length=40")
     """gridworld ids; ``id:key=value`` makes a variant, e.g. ``DGQL/LineGrid-v0:length=40`` (its own
     shortest-path demo and a time limit of twice its cells)"""
-    algorithms: tuple[str, ...] = ALGORITHMS
-    """base algorithms, each run plain and with DGQL: qlearning, dqn"""
+    algorithms: tuple[str, ...] = ("qlearning",)
+    """base algorithms, each run plain and with DGQL: qlearning (the paper's "standard Q-learning", Figure 1;
+    `make study`), dqn (DQN on the shipped layouts, ~25 minutes here; `make study-dqn` writes
+    docs/value_propagation_dqn/)"""
     full: bool = False
     """run DQN on every layout too (by default DQN runs on the shipped layouts only, which keeps
     `make study` short; the 40-cell line grid adds about 15 minutes of DQN)"""
@@ -600,11 +604,13 @@ def q_error_table(runs: list[RunResult], args: Args) -> list[str]:
 def summarise(runs: list[RunResult], args: Args) -> str:
     """The markdown report."""
     budgets = ", ".join(f"{ALGORITHM_NAMES[a]} {getattr(args, a + '_budget'):,}" for a in args.algorithms)
+    names = " and ".join(ALGORITHM_NAMES[a] for a in args.algorithms)
+    files = " and ".join(f"`hyperparams/{a}.yml`" for a in args.algorithms)
     lines = [
-        "# Value propagation: DGQL against Q-learning and DQN on the gridworlds",
+        f"# Value propagation: DGQL against {names} on the gridworlds",
         "",
         f"Seeds: {args.seeds} per layout, method and stage check. Budgets (policy steps per run): {budgets}. "
-        "Hyperparameters: `hyperparams/qlearning.yml` and `hyperparams/dqn.yml` (plain ids for the baselines, "
+        f"Hyperparameters: {files} (plain ids for the baselines, "
         "`...Replay-v0` ids for DGQL). Success is measured from the true start (no replay), one greedy episode "
         f"every {args.measure_every} policy steps (the envs and greedy policies are deterministic); a run stops "
         f"once solved at three measurements in a row after {args.min_steps:,} policy steps.",
