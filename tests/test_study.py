@@ -77,8 +77,8 @@ def test_quick_study_writes_table_plot_data_and_summary(tmp_path):
 
 
 def test_shipped_summary_follows_the_schema():
-    _check_summary_schema(json.loads((ROOT / "docs" / "value_propagation_summary.json").read_text()))
-    _check_summary_schema(json.loads((ROOT / "docs" / "value_propagation_dqn" / "value_propagation_summary.json").read_text()))
+    for folder in (ROOT / "docs", ROOT / "docs" / "value_propagation_dqn"):
+        _check_summary_schema(json.loads((folder / "value_propagation_summary.json").read_text()))
 
 
 def test_the_default_study_is_the_papers_figure_1_and_dqn_is_its_own_job():
