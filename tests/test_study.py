@@ -116,11 +116,14 @@ def test_steps_to_solve_counts_every_env_step_and_the_table_marks_budget_bounds(
 
 
 def test_jobs_run_dqn_on_the_long_line_only_with_full():
-    default = {(j.algorithm, j.layout) for j in jobs(parse_args([]))}
+    both = ["--algorithms", "qlearning", "dqn"]
+    default = {(j.algorithm, j.layout) for j in jobs(parse_args(both))}
     assert ("qlearning", "DGQL/LineGrid-v0:length=40") in default
     assert ("dqn", "DGQL/LineGrid-v0:length=40") not in default
-    assert ("dqn", "DGQL/LineGrid-v0:length=40") in {(j.algorithm, j.layout) for j in jobs(parse_args(["--full"]))}
-    assert len(jobs(parse_args([]))) == (4 + 3) * 3 * 5
+    full = {(j.algorithm, j.layout) for j in jobs(parse_args([*both, "--full"]))}
+    assert ("dqn", "DGQL/LineGrid-v0:length=40") in full
+    assert len(jobs(parse_args(both))) == (4 + 3) * 3 * 5
+    assert len(jobs(parse_args([]))) == 4 * 3 * 5  # make study: Q-learning only
 
 
 def test_hyperparameters_come_from_the_yamls():
