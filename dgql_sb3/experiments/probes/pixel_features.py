@@ -18,8 +18,11 @@ This probe asks, without RL, whether the learner's encoder *can* read those inpu
    features (MSE, Adam) on the frames of the first 80% of scenes and tested on the rest.
 
 The table gives, per feature, the test RMSE in the feature's units and ``R^2`` (1 = read exactly,
-0 = no better than the mean). Frames are cached in ``OUT/pixel_features_frames.npz``; the table
-goes to stdout and ``OUT/pixel_features.md``, the numbers to ``OUT/pixel_features.json``.
+0 = no better than the mean), and ``R^2`` on as many training frames (as low as the test's: the
+encoder cannot fit it at all; far higher: it memorised the training scenes). Frames are cached in
+``OUT/pixel_features_frames_<scenes>x<rollouts>.npz`` (the scenes of the shipped sets are prefixes of
+each other, so the set does not enter the name); the table goes to stdout and
+``OUT/pixel_features_<scenes>x<rollouts>_<encoders>_steps<N>_pad<P>.md``, the numbers to the ``.json`` beside it.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ NOISES = (0.0, 0.3, 0.6)
 @dataclass
 class Args:
     scenes: int
+    demo_set: str
     rollouts: int
     steps: int
     batch_size: int
@@ -72,7 +76,8 @@ class Args:
 
 def parse_args(argv: list[str] | None = None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenes", type=int, default=100, help="demo scenes used (of the shipped 100)")
+    parser.add_argument("--scenes", type=int, default=100, help="demo scenes used (the set's first)")
+    parser.add_argument("--demo-set", default="bingrasp_100.npz", help="a shipped BinGrasp demo set")
     parser.add_argument("--rollouts", type=int, default=3, choices=(1, 2, 3), help="noise levels per scene")
     parser.add_argument("--steps", type=int, default=4000, help="gradient steps per encoder")
     parser.add_argument("--batch-size", type=int, default=64)
@@ -82,8 +87,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs/grasping/pixels/probes"))
     ns = parser.parse_args(argv)
-    if not 5 <= ns.scenes <= 100:
-        parser.error(f"--scenes must be in [5, 100], got {ns.scenes}")
+    if ns.scenes < 5:
+        parser.error(f"--scenes must be >= 5, got {ns.scenes}")
     return Args(**vars(ns))
 
 
@@ -99,12 +104,14 @@ def features(env: BinGraspEnv) -> np.ndarray:
 
 def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frames ``(N, 64, 64, 3) uint8``, their features ``(N, F)`` and scene index ``(N,)``, cached."""
-    cache = args.out / "pixel_features_frames.npz"
+    cache = args.out / f"pixel_features_frames_{args.scenes}x{args.rollouts}.npz"
     if cache.exists():
         with np.load(cache) as data:
-            if int(data["scenes"]) == args.scenes and int(data["rollouts"]) == args.rollouts:
-                return data["frames"], data["features"], data["scene"]
-    demos = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).demos[: args.scenes]
+            return data["frames"], data["features"], data["scene"]
+    demos = load_demos(dgql_envs.shipped_demos(args.demo_set)).demos
+    if len(demos) < args.scenes:
+        raise SystemExit(f"{args.demo_set} has {len(demos)} demos; --scenes {args.scenes} needs a larger set")
+    demos = demos[: args.scenes]
     env = BinGraspEnv(observation="image")
     rng = np.random.default_rng(args.seed)
     frames: list[np.ndarray] = []
@@ -135,8 +142,7 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     result = np.stack(frames), np.stack(targets).astype(np.float32), np.array(scene)
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=args.out, suffix=".npz", delete=False) as handle:
-        np.savez_compressed(handle, frames=result[0], features=result[1], scene=result[2],
-                            scenes=args.scenes, rollouts=args.rollouts)  # fmt: skip
+        np.savez_compressed(handle, frames=result[0], features=result[1], scene=result[2])
     os.replace(handle.name, cache)
     return result
 
@@ -162,15 +168,21 @@ def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarra
         loss.backward()
         optimizer.step()
     cpu_s = time.process_time() - start
-    test_rows = th.from_numpy(np.flatnonzero(~train))
-    with th.no_grad():
-        predicted = th.cat([model(images[chunk]) for chunk in test_rows.split(512)]).numpy() * std + mean
-    truth = targets[~train]
-    rmse = np.sqrt(((predicted - truth) ** 2).mean(0))
-    r2 = 1.0 - ((predicted - truth) ** 2).mean(0) / truth.var(0)
-    result: dict[str, Any] = {"encoder": name, "cpu_s": round(cpu_s, 1), "train_loss": loss.item()}
-    for (feature, _, _), error, score, spread in zip(FEATURES, rmse, r2, truth.std(0)):
-        result[feature] = {"rmse": float(error), "r2": float(score), "std": float(spread)}
+
+    def scores(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        with th.no_grad():
+            predicted = th.cat([model(images[chunk]) for chunk in th.from_numpy(rows).split(512)]).numpy()
+        truth = targets[rows]
+        squared = ((predicted * std + mean - truth) ** 2).mean(0)
+        return np.sqrt(squared), 1.0 - squared / truth.var(0), truth.std(0)
+
+    rmse, r2, spread = scores(np.flatnonzero(~train))
+    # R^2 on as many training frames: far above the test's = memorised scenes; as low = the frame lacks it
+    _, train_r2, _ = scores(rng.choice(train_rows, min(len(train_rows), int((~train).sum())), replace=False))
+    result: dict[str, Any] = {"encoder": name, "cpu_s": round(cpu_s, 1), "train_loss": loss.item(), "steps": args.steps,
+                              "pad": args.pad}  # fmt: skip
+    for (feature, _, _), *values in zip(FEATURES, rmse, r2, spread, train_r2):
+        result[feature] = dict(zip(("rmse", "r2", "std", "train_r2"), map(float, values)))
     return result
 
 
@@ -185,18 +197,20 @@ def main(argv: list[str] | None = None) -> None:
     lines = [f"{len(frames)} frames ({int(train.sum())} train / {int((~train).sum())} test, split by scene); "
              f"{args.steps} steps of batch {args.batch_size}, lr {args.learning_rate}, shift pad {args.pad}", "",
              "| feature | unit | std | "
-             + " | ".join(f"{r['encoder']} RMSE | {r['encoder']} R^2" for r in results) + " |",
-             "|---|---|---|" + "---|---|" * len(results)]  # fmt: skip
+             + " | ".join(f"{r['encoder']} RMSE | R^2 | R^2 on training frames" for r in results) + " |",
+             "|---|---|---|" + "---|---|---|" * len(results)]  # fmt: skip
     for feature, _, unit in FEATURES:
-        cells = " | ".join(f"{r[feature]['rmse']:.4f} | {r[feature]['r2']:.2f}" for r in results)
+        cells = " | ".join(f"{r[feature]['rmse']:.4f} | {r[feature]['r2']:.2f} | {r[feature]['train_r2']:.2f}"
+                           for r in results)  # fmt: skip
         lines.append(f"| {feature} | {unit} | {results[0][feature]['std']:.4f} | {cells} |")
     lines.append("")
     lines.append("CPU-s per encoder: " + ", ".join(f"{r['encoder']} {r['cpu_s']}" for r in results))
     table = "\n".join(lines)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "pixel_features.md").write_text(table + "\n")
-    (args.out / "pixel_features.json").write_text(json.dumps(results, indent=1) + "\n")
+    stem = f"pixel_features_{args.scenes}x{args.rollouts}_{'-'.join(args.encoders)}_steps{args.steps}_pad{args.pad}"
+    (args.out / f"{stem}.md").write_text(table + "\n")
+    (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1) + "\n")
 
 
 if __name__ == "__main__":
