@@ -247,7 +247,8 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for row in rows:
-        changes = ", ".join(f"`{item}`" for item in row["set"]) or "(the YAML as it is)"
+        items = [*(f"observation {item}" for item in row.get("observation", [])), *row["set"]]
+        changes = ", ".join(f"`{item}`" for item in items) or "(the YAML as it is)"
         scenes = "-" if row["scenes"] is None else f"{row['scenes'][1]} from {row['scenes'][0]:,}"
         lines.append(
             f"| {row['method']} | {row['variant']} | {changes} | {row['condition']} | {row['seeds']} | "
