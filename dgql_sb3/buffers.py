@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
@@ -46,19 +46,20 @@ class DemoTransitions:
     """All transitions of a demo set, replayed through the env, in order.
 
     Attributes:
-        observations: ``(M, *obs_shape)`` observation before each action, as the env emits it.
+        observations: ``(M, *obs_shape)`` observation before each action, as the env emits it; for a
+            ``Dict`` observation space (e.g. ``proprioception=True``), a dict of such arrays, one per key.
         actions: ``(M, *action_shape)`` the demo actions, in the env's units.
         rewards: ``(M,)`` rewards of the replay.
-        next_observations: ``(M, *obs_shape)`` observation after each action.
+        next_observations: ``(M, *obs_shape)`` observation after each action (a dict, like ``observations``).
         terminated: ``(M,)`` the env ended the episode at this step.
         demo_end: ``(M,)`` last step of its demo.
         demo_index: ``(M,)`` index of the demo each transition comes from.
     """
 
-    observations: np.ndarray
+    observations: np.ndarray | dict[str, np.ndarray]
     actions: np.ndarray
     rewards: np.ndarray
-    next_observations: np.ndarray
+    next_observations: np.ndarray | dict[str, np.ndarray]
     terminated: np.ndarray
     demo_end: np.ndarray
     demo_index: np.ndarray
@@ -91,7 +92,6 @@ def demo_transitions(
     Raises:
         DemoMismatchError: the replay does not reproduce a demo: different rewards, a different
             success, or an episode that ends before the demo does.
-        ValueError: a ``Dict`` observation space (not supported yet).
     """
     demo_set: DemoSet = load_demos(resolve_demo_path(demos))
     if env_id is None:
@@ -100,9 +100,6 @@ def demo_transitions(
         kwargs = dict(env_kwargs or {})
     spec = dataclasses.replace(gym.spec(env_id), max_episode_steps=None)
     env = gym.make(spec, **kwargs)
-    if isinstance(env.observation_space, spaces.Dict):
-        env.close()
-        raise ValueError("demo_transitions does not support Dict observation spaces yet")
     demo_set.check_compatible(None, env.action_space, dynamics_version=getattr(env.unwrapped, "dynamics_version", None))
     columns: dict[str, list[Any]] = {
         name: [] for name in ("obs", "act", "rew", "next", "term", "end", "index")
@@ -144,19 +141,41 @@ def demo_transitions(
     finally:
         env.close()
     return DemoTransitions(
-        observations=np.asarray(columns["obs"]),
+        observations=_stacked(columns["obs"]),
         actions=np.asarray(columns["act"]),
         rewards=np.asarray(columns["rew"], dtype=np.float32),
-        next_observations=np.asarray(columns["next"]),
+        next_observations=_stacked(columns["next"]),
         terminated=np.asarray(columns["term"], dtype=bool),
         demo_end=np.asarray(columns["end"], dtype=bool),
         demo_index=np.asarray(columns["index"], dtype=np.int64),
     )
 
 
-def _to_buffer_layout(observations: np.ndarray, buffer: ReplayBuffer) -> np.ndarray:
+def _stacked(observations: list[Any]) -> np.ndarray | dict[str, np.ndarray]:
+    """A list of observations as one array, or as one array per key for ``Dict`` observations."""
+    if observations and isinstance(observations[0], dict):
+        return {key: np.asarray([obs[key] for obs in observations]) for key in observations[0]}
+    return np.asarray(observations)
+
+
+def _to_buffer_layout(
+    observations: np.ndarray | dict[str, np.ndarray], buffer: ReplayBuffer
+) -> np.ndarray | dict[str, np.ndarray]:
     """Observations in the buffer's layout: channel-last images become channel-first if it expects so."""
-    shape = tuple(buffer.obs_shape)
+    if isinstance(observations, dict) or isinstance(buffer.obs_shape, dict):
+        shapes = buffer.obs_shape
+        if not isinstance(observations, dict) or not isinstance(shapes, dict) or set(observations) != set(shapes):
+            keys = sorted(observations) if isinstance(observations, dict) else "one array"
+            raise ValueError(
+                f"demo observations have keys {keys} but the replay buffer stores "
+                f"{sorted(shapes) if isinstance(shapes, dict) else 'one array'}; the demos come from an env "
+                "with another observation space"
+            )
+        return {key: _array_to_layout(value, tuple(shapes[key]), buffer) for key, value in observations.items()}
+    return _array_to_layout(observations, tuple(buffer.obs_shape), buffer)
+
+
+def _array_to_layout(observations: np.ndarray, shape: tuple[int, ...], buffer: ReplayBuffer) -> np.ndarray:
     if isinstance(buffer.observation_space, spaces.Discrete):
         return observations.reshape(len(observations), *shape)
     if observations.shape[1:] == shape:
@@ -183,13 +202,13 @@ def add_transitions(buffer: ReplayBuffer, transitions: DemoTransitions) -> int:
     A buffer with ``n_envs > 1`` is filled ``n_envs`` transitions per row; a last, partial row is
     padded with transitions from the start of the set (a few demo transitions appear twice).
 
+    ``Dict`` observations (e.g. ``proprioception=True``) go into a ``DictReplayBuffer`` or a
+    :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer` made for the same ``Dict`` space.
+
     Raises:
-        ValueError: a ``DictReplayBuffer``, a buffer with ``optimize_memory_usage`` (it derives the
-            next observation from the next row, which demo rows do not follow), or observations
-            that do not fit the buffer.
+        ValueError: a buffer with ``optimize_memory_usage`` (it derives the next observation from
+            the next row, which demo rows do not follow), or observations that do not fit the buffer.
     """
-    if isinstance(buffer, DictReplayBuffer):
-        raise ValueError("add_transitions does not support DictReplayBuffer yet")
     if buffer.optimize_memory_usage:
         raise ValueError(
             "demos cannot go into a replay buffer with optimize_memory_usage=True; use "
@@ -207,9 +226,9 @@ def add_transitions(buffer: ReplayBuffer, transitions: DemoTransitions) -> int:
     for row in range(rows):
         idx = order[row * n_envs : (row + 1) * n_envs]
         timeouts = transitions.demo_end[idx] & ~transitions.terminated[idx]
-        buffer.add(
-            obs[idx],
-            next_obs[idx],
+        buffer.add(  # a DictReplayBuffer's add takes the dicts (SB3 types it as the base class's)
+            {key: value[idx] for key, value in obs.items()} if isinstance(obs, dict) else obs[idx],  # type: ignore[arg-type]
+            {key: value[idx] for key, value in next_obs.items()} if isinstance(next_obs, dict) else next_obs[idx],  # type: ignore[arg-type]
             actions[idx],
             transitions.rewards[idx],
             transitions.terminated[idx] | transitions.demo_end[idx],

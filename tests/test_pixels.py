@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-import dgql_envs  # noqa: F401
+import dgql_envs
 from dgql_sb3.pixel_buffer import PixelReplayBuffer
 from dgql_sb3.qtopt import QTOpt
 from dgql_sb3.qtopt.encoders import PixelEncoder, RandomShiftsAug
@@ -259,3 +260,35 @@ def test_image_envs_exit_without_an_egl_traceback_when_not_closed(tmp_path: Path
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "done"
     assert "Traceback" not in result.stderr and "EGL" not in result.stderr, result.stderr
+
+
+@pytest.mark.robot
+def test_demos_replay_into_dict_buffers_with_the_frame_and_the_grippers_state() -> None:
+    """``proprioception=True`` demos: replayed as dicts, stored by SB3's Dict buffer and by the pixel buffer."""
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from dgql_envs.demos import load_demos
+    from dgql_sb3.buffers import add_transitions, demo_transitions
+
+    shipped = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz"))
+    two = dataclasses.replace(shipped, demos=shipped.demos[:2])
+    kwargs = {"proprioception": True, "image_size": 32}
+    transitions = demo_transitions(two, IMAGE_ID, kwargs)
+    assert isinstance(transitions.observations, dict) and set(transitions.observations) == {"image", "proprio"}
+    count = len(transitions)
+    assert transitions.observations["image"].shape == (count, 32, 32, 3)
+    assert transitions.observations["proprio"].shape == (count, 8)
+    # within a demo, each next observation is the following observation
+    same_demo = transitions.demo_index[1:] == transitions.demo_index[:-1]
+    np.testing.assert_array_equal(transitions.next_observations["proprio"][:-1][same_demo],
+                                  transitions.observations["proprio"][1:][same_demo])  # fmt: skip
+    env = gym.make(IMAGE_ID, **kwargs)
+    proprio = env.observation_space["proprio"]  # type: ignore[index]
+    space = spaces.Dict({"image": spaces.Box(0, 255, (3, 32, 32), np.uint8), "proprio": proprio})
+    for buffer in (DictReplayBuffer(count + 1, space, env.action_space, device="cpu"),
+                   PixelReplayBuffer(count + 1, space, env.action_space, device="cpu")):  # fmt: skip
+        assert add_transitions(buffer, transitions) == count
+        sample = buffer.sample(4)
+        assert tuple(sample.observations["image"].shape) == (4, 3, 32, 32)
+        assert tuple(sample.next_observations["proprio"].shape) == (4, 8)
+    env.close()

@@ -54,6 +54,7 @@ class HiddenCommand(gym.ObservationWrapper):
 
 def hide_command(transitions: DemoTransitions) -> DemoTransitions:
     """The transitions with the gripper command in force set to 0 in every observation."""
+    assert isinstance(transitions.observations, np.ndarray) and isinstance(transitions.next_observations, np.ndarray)
     observations, next_observations = transitions.observations.copy(), transitions.next_observations.copy()
     observations[:, GRIP_COMMAND_FEATURE] = next_observations[:, GRIP_COMMAND_FEATURE] = 0.0
     return dataclasses.replace(transitions, observations=observations, next_observations=next_observations)
@@ -103,6 +104,7 @@ def main(argv: list[str] | None = None) -> None:
             if statistics is not None:
                 statistics.training = False
             # Open loop on its training states, the expert's close steps found on the observations as they are.
+            assert isinstance(transitions.observations, np.ndarray)  # the state id's
             fit = open_loop_fit(model, statistics, replayed, shown=transitions.observations)
             env = make_env()
             if statistics is not None:

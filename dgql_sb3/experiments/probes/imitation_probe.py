@@ -73,6 +73,7 @@ def open_loop_fit(
     the command in force is still read from the transitions' own.
     """
     observations: np.ndarray | dict[str, np.ndarray] = transitions.observations if shown is None else shown
+    assert isinstance(transitions.observations, np.ndarray)  # the state id's
     command_in_force = transitions.observations[:, GRIP_COMMAND_FEATURE] > 0
     if statistics is not None:
         observations = statistics.normalize_obs(observations)
