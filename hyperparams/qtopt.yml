@@ -36,8 +36,8 @@ MountainCarContinuous-v0:
 # frame per transition: 200,000 transitions in ~2.5 GB). Batch 32 (Nature DQN's on Atari pixels): a
 # gradient step costs ~0.65x of batch 64's here, and NatureCNN's [256] ~3x (benchmarks/results/pixels.txt).
 # The frame does not show the gripper's fingers or command (docs/results/pixels.md, findings 5-7): with
-# env_kwargs proprioception: true and policy: MultiInputPolicy the critic also gets the gripper's state, and the
-# curriculum moved 2.5-4x faster in one screen; not the default yet (every method of the suite must read it).
+# env_kwargs proprioception: true and policy: MultiInputPolicy the critic also gets the gripper's state; its gain
+# is not measured cleanly yet (finding 7), and it is not the default (every method of the suite must read it).
 DGQL/BinGrasp-v0: &bingrasp-image
   n_timesteps: 400000
   policy: CnnPolicy
