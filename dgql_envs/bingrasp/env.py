@@ -574,13 +574,7 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
     def state_vector(self) -> np.ndarray:
         """The low-dimensional observation (see the class docstring)."""
         data = self._data
-        yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
-        parts = [
-            data.site_xpos[self._grip_site],
-            [np.sin(yaw), np.cos(yaw)],
-            data.qpos[self._finger_qpos],
-            data.userdata[_GRIP_COMMAND : _GRIP_COMMAND + 1],
-        ]
+        parts: list[Any] = list(self._gripper_state())
         for body_id in self.task.object_body_ids:
             parts.append(data.xpos[body_id])
             parts.append(data.xquat[body_id])
@@ -594,13 +588,17 @@ class BinGraspEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def proprio_vector(self) -> np.ndarray:
         """The ``"proprio"`` entry of ``proprioception=True`` (see the class docstring)."""
+        centre, half = (WORKSPACE_HIGH + WORKSPACE_LOW) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+        scale = np.concatenate([half, [1.0, 1.0], [FINGERS_OPEN[0]] * 2, [1.0]])
+        offset = np.concatenate([centre, np.zeros(PROPRIO_SIZE - 3)])
+        return ((np.concatenate(self._gripper_state()) - offset) / scale).astype(np.float32)
+
+    def _gripper_state(self) -> list[np.ndarray]:
+        """Grip position (3), yaw ``sin``/``cos`` (2), finger joints (2), grip command (1): the state's first 8."""
         data = self._data
         yaw = grasp_yaw(data.site_xmat[self._grip_site].reshape(3, 3))
-        centre, half = (WORKSPACE_HIGH + WORKSPACE_LOW) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
-        return np.concatenate([
-            (data.site_xpos[self._grip_site] - centre) / half, [np.sin(yaw), np.cos(yaw)],
-            data.qpos[self._finger_qpos] / FINGERS_OPEN[0], data.userdata[_GRIP_COMMAND : _GRIP_COMMAND + 1],
-        ]).astype(np.float32)  # fmt: skip
+        return [data.site_xpos[self._grip_site], np.array([np.sin(yaw), np.cos(yaw)]), data.qpos[self._finger_qpos],
+                data.userdata[_GRIP_COMMAND : _GRIP_COMMAND + 1]]  # fmt: skip
 
     def _render_camera(self, size: int) -> np.ndarray:
         return self._draw(size).copy()
