@@ -19,7 +19,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 import dgql_envs
 from dgql_sb3.pixel_buffer import PixelReplayBuffer
 from dgql_sb3.qtopt import QTOpt
-from dgql_sb3.qtopt.encoders import PixelEncoder, RandomShiftsAug
+from dgql_sb3.qtopt.encoders import KEYPOINT_CONV_LAYERS, PixelEncoder, RandomShiftsAug, SpatialSoftmax
 
 IMAGE_ID, STATE_ID = "DGQL/BinGrasp-v0", "DGQL/BinGraspState-v0"
 TINY = dict(net_arch=[8], features_extractor_kwargs=dict(conv_layers=((4, 8, 8), (8, 3, 1)), trunk_dim=8))
@@ -145,6 +145,34 @@ def test_random_shifts_are_whole_pixel_crops_of_the_edge_padded_image(layout: st
         offsets.add(matches[0])
     assert len(offsets) > 10, "the shifts must differ between images"
     assert RandomShiftsAug(0)(images) is images
+
+
+# -- keypoints ------------------------------------------------------------------------------------------
+def test_spatial_softmax_reads_where_each_channel_fires_in_image_coordinates() -> None:
+    """A channel with one strong pixel at row r, column c reads (x, y) = that pixel's place in [-1, 1]."""
+    maps = th.full((2, 3, 5, 7), -50.0)
+    places = [[(0, 0), (4, 6), (2, 3)], [(1, 5), (3, 1), (0, 6)]]
+    for b, channels in enumerate(places):
+        for c, (row, col) in enumerate(channels):
+            maps[b, c, row, col] = 50.0
+    keypoints = SpatialSoftmax(5, 7)(maps).reshape(2, 3, 2)
+    expected = th.tensor([[[-1 + 2 * col / 6, -1 + 2 * row / 4] for row, col in channels] for channels in places])
+    assert th.allclose(keypoints, expected, atol=1e-4)
+    flat = SpatialSoftmax(5, 7)(th.zeros(1, 2, 5, 7))
+    assert th.allclose(flat, th.zeros(1, 4), atol=1e-6), "a flat map reads the image centre"
+
+
+def test_keypoint_encoder_gives_two_numbers_per_channel_and_reads_frames_as_floats_do() -> None:
+    space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+    raw = PixelEncoder(space, conv_layers=KEYPOINT_CONV_LAYERS, trunk_dim=None, spatial_softmax=True)
+    assert raw.features_dim == 2 * KEYPOINT_CONV_LAYERS[-1][0]
+    frames = th.from_numpy(np.random.default_rng(1).integers(0, 256, size=(4, 3, 64, 64), dtype=np.uint8))
+    keypoints = raw(frames)
+    assert keypoints.shape == (4, raw.features_dim) and bool((keypoints.abs() <= 1).all())
+    assert th.allclose(keypoints, raw(frames.float() / 255), atol=1e-5)
+    assert not isinstance(raw.convs[-1], th.nn.ReLU), "the softmax reads the last map's raw logits"
+    with pytest.raises(ValueError, match="spatial_softmax must be True or False"):
+        PixelEncoder(space, spatial_softmax="yes")  # type: ignore[arg-type]
 
 
 # -- the learner on the real env -----------------------------------------------------------------------

@@ -28,6 +28,32 @@ from torch.nn import functional as F
 
 #: Default conv stack of :class:`PixelEncoder`: (out_channels, kernel, stride) per layer.
 DEFAULT_CONV_LAYERS: tuple[tuple[int, int, int], ...] = ((16, 4, 4), (32, 3, 2), (32, 3, 1))
+#: Conv stack for ``spatial_softmax=True``: no second stride, so the keypoints are read from a 12x12
+#: map (the default stack's is 5x5) at 64 px.
+KEYPOINT_CONV_LAYERS: tuple[tuple[int, int, int], ...] = ((16, 4, 4), (32, 3, 1), (32, 3, 1))
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoints of a feature map: per channel, the softmax-weighted mean image position (x, y).
+
+    Levine et al. 2016 (https://arxiv.org/abs/1504.00702) read image positions this way; robomimic's
+    image encoders end in one. Input ``(B, C, H, W)``, output ``(B, 2 C)``: every channel's expected x
+    then y, in ``[-1, 1]`` (left/top = -1). A learnt temperature (one per module, initial 1) sharpens
+    or flattens the softmax.
+    """
+
+    def __init__(self, height: int, width: int) -> None:
+        super().__init__()
+        if height < 1 or width < 1:
+            raise ValueError(f"SpatialSoftmax needs a map of at least 1x1, got {height}x{width}")
+        ys, xs = th.meshgrid(th.linspace(-1.0, 1.0, height), th.linspace(-1.0, 1.0, width), indexing="ij")
+        self.register_buffer("positions", th.stack([xs.reshape(-1), ys.reshape(-1)], dim=1))  # (H W, 2)
+        self.log_temperature = nn.Parameter(th.zeros(()))
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        batch, channels = features.shape[:2]
+        weights = th.softmax(features.reshape(batch, channels, -1) / self.log_temperature.exp(), dim=-1)
+        return (weights @ self.positions).reshape(batch, 2 * channels)  # type: ignore[operator]
 
 
 def image_keys(observation_space: spaces.Space) -> list[str]:
@@ -68,6 +94,10 @@ class PixelEncoder(BaseFeaturesExtractor):
             image entry and any number of vector entries (e.g. proprioception).
         conv_layers: ``(out_channels, kernel, stride)`` per conv layer, each followed by a ReLU.
         trunk_dim: size of the linear + LayerNorm + tanh trunk after the convs (DrQ-v2's); ``None``: none.
+        spatial_softmax: read the last conv map as keypoints (:class:`SpatialSoftmax`, two numbers per
+            channel: where in the image that channel fires) instead of flattening it; the last layer
+            gets no ReLU then. Pair it with a conv stack that keeps a finer map, e.g.
+            :data:`KEYPOINT_CONV_LAYERS`.
 
     Raises:
         ValueError: the observation has no image, more than one image, an image smaller than
@@ -79,7 +109,10 @@ class PixelEncoder(BaseFeaturesExtractor):
         observation_space: spaces.Space,
         conv_layers: Sequence[Sequence[int]] = DEFAULT_CONV_LAYERS,
         trunk_dim: int | None = 64,
+        spatial_softmax: bool = False,
     ) -> None:
+        if not isinstance(spatial_softmax, (bool, np.bool_)):
+            raise ValueError(f"spatial_softmax must be True or False, got {spatial_softmax!r}")
         if isinstance(observation_space, spaces.Dict):
             keys = image_keys(observation_space)
             if len(keys) != 1:
@@ -122,13 +155,19 @@ class PixelEncoder(BaseFeaturesExtractor):
             raise ValueError("conv_layers must have at least one layer")
         if trunk_dim is not None and (isinstance(trunk_dim, bool) or int(trunk_dim) < 1):
             raise ValueError(f"trunk_dim must be None or an integer >= 1, got {trunk_dim!r}")
-        flat = in_channels * size_h * size_w
+        if spatial_softmax:
+            # the softmax reads the last map's raw activations (a ReLU would zero its negative logits)
+            layers = [*layers[:-1], SpatialSoftmax(size_h, size_w)]
+            flat = 2 * in_channels
+        else:
+            layers.append(nn.Flatten())
+            flat = in_channels * size_h * size_w
         image_dim = flat if trunk_dim is None else int(trunk_dim)
         super().__init__(observation_space, features_dim=image_dim + vector_dim)
         self.image_key = image_key
         self.vector_keys = vector_keys
         self.conv_output_dim = flat
-        self.convs = nn.Sequential(*layers, nn.Flatten())
+        self.convs = nn.Sequential(*layers)
         self.trunk: nn.Module = (
             nn.Identity() if trunk_dim is None
             else nn.Sequential(nn.Linear(flat, image_dim), nn.LayerNorm(image_dim), nn.Tanh())
@@ -252,8 +291,10 @@ class RandomShiftsAug(nn.Module):
 
 __all__ = [
     "DEFAULT_CONV_LAYERS",
+    "KEYPOINT_CONV_LAYERS",
     "PixelEncoder",
     "RandomShiftsAug",
+    "SpatialSoftmax",
     "check_augmentation_pad",
     "has_image",
     "image_keys",

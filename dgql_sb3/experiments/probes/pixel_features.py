@@ -22,7 +22,8 @@ The table gives, per feature, the test RMSE in the feature's units and ``R^2`` (
 encoder cannot fit it at all; far higher: it memorised the training scenes). Frames are cached in
 ``OUT/pixel_features_frames_<scenes>x<rollouts>.npz`` (the scenes of the shipped sets are prefixes of
 each other, so the set does not enter the name); the table goes to stdout and
-``OUT/pixel_features_<scenes>x<rollouts>_<encoders>_steps<N>_pad<P>.md``, the numbers to the ``.json`` beside it.
+``OUT/pixel_features_<scenes>x<rollouts>_<encoders>_steps<N>_pad<P>[_<S>px].md`` (``_<S>px`` for
+``--image-size S`` other than 64), the numbers to the ``.json`` beside it.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from torch import nn
 import dgql_envs
 from dgql_envs.bingrasp import BinGraspEnv
 from dgql_envs.demos import load_demos
-from dgql_sb3.qtopt.encoders import DEFAULT_CONV_LAYERS, PixelEncoder, RandomShiftsAug
+from dgql_sb3.qtopt.encoders import DEFAULT_CONV_LAYERS, KEYPOINT_CONV_LAYERS, PixelEncoder, RandomShiftsAug
 
 #: Feature names and their slice of the object-centric state vector (``BinGraspEnv.state_vector``).
 FEATURES: tuple[tuple[str, int, str], ...] = (
@@ -52,10 +53,12 @@ FEATURES: tuple[tuple[str, int, str], ...] = (
     ("finger joint", 5, "m"), ("grip command", 7, "+-1"),
     ("object dx", 50, "m"), ("object dy", 51, "m"), ("object dz", 52, "m"),
 )  # fmt: skip
-#: Encoder variants: ``(conv_layers, trunk_dim)``.
-ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int]] = {
-    "default": (DEFAULT_CONV_LAYERS, 64),
-    "finer": (((32, 3, 2), (32, 3, 2), (32, 3, 1)), 64),
+#: Encoder variants: ``(conv_layers, trunk_dim, spatial_softmax)``.
+ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int, bool]] = {
+    "default": (DEFAULT_CONV_LAYERS, 64, False),
+    "finer": (((32, 3, 2), (32, 3, 2), (32, 3, 1)), 64, False),
+    # keypoints (x, y per channel) of a 12x12 map instead of a flattened 5x5 one
+    "keypoints": (KEYPOINT_CONV_LAYERS, 64, True),
 }
 NOISES = (0.0, 0.3, 0.6)
 
@@ -72,6 +75,7 @@ class Args:
     encoders: list[str]
     seed: int
     out: Path
+    image_size: int = 64
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -84,11 +88,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--pad", type=int, default=4, help="random-shift pad during training (0: none)")
     parser.add_argument("--encoders", nargs="+", default=["default"], choices=sorted(ENCODERS))
+    parser.add_argument("--image-size", type=int, default=64,
+                        help="side of the camera frames in pixels (the env's image_size; the ids' is 64)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs/grasping/pixels/probes"))
     ns = parser.parse_args(argv)
     if ns.scenes < 5:
         parser.error(f"--scenes must be >= 5, got {ns.scenes}")
+    if ns.image_size < 16:
+        parser.error(f"--image-size must be >= 16 pixels, got {ns.image_size}")
     return Args(**vars(ns))
 
 
@@ -102,9 +110,14 @@ def features(env: BinGraspEnv) -> np.ndarray:
     return state[[index for _, index, _ in FEATURES]]
 
 
+def _size_tag(args: Args) -> str:
+    """``""`` for the ids' 64 px frames (the names of the first tables), ``"_96px"`` otherwise."""
+    return "" if args.image_size == 64 else f"_{args.image_size}px"
+
+
 def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Frames ``(N, 64, 64, 3) uint8``, their features ``(N, F)`` and scene index ``(N,)``, cached."""
-    cache = args.out / f"pixel_features_frames_{args.scenes}x{args.rollouts}.npz"
+    """Frames ``(N, S, S, 3) uint8``, their features ``(N, F)`` and scene index ``(N,)``, cached."""
+    cache = args.out / f"pixel_features_frames_{args.scenes}x{args.rollouts}{_size_tag(args)}.npz"
     if cache.exists():
         with np.load(cache) as data:
             return data["frames"], data["features"], data["scene"]
@@ -112,7 +125,7 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if len(demos) < args.scenes:
         raise SystemExit(f"{args.demo_set} has {len(demos)} demos; --scenes {args.scenes} needs a larger set")
     demos = demos[: args.scenes]
-    env = BinGraspEnv(observation="image")
+    env = BinGraspEnv(observation="image", image_size=args.image_size)
     rng = np.random.default_rng(args.seed)
     frames: list[np.ndarray] = []
     targets: list[np.ndarray] = []
@@ -150,8 +163,10 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarray, args: Args) -> dict[str, Any]:
     """Train encoder ``name`` + a linear head on the ``train`` rows; test RMSE and R^2 per feature on the rest."""
     th.manual_seed(args.seed)
-    conv_layers, trunk_dim = ENCODERS[name]
-    encoder = PixelEncoder(spaces.Box(0, 255, (3, 64, 64), np.uint8), conv_layers=conv_layers, trunk_dim=trunk_dim)
+    conv_layers, trunk_dim, spatial_softmax = ENCODERS[name]
+    size = frames.shape[1]
+    encoder = PixelEncoder(spaces.Box(0, 255, (3, size, size), np.uint8), conv_layers=conv_layers, trunk_dim=trunk_dim,
+                           spatial_softmax=spatial_softmax)  # fmt: skip
     model = nn.Sequential(encoder, nn.Linear(encoder.features_dim, targets.shape[1]))
     optimizer = th.optim.Adam(model.parameters(), lr=args.learning_rate)
     mean, std = targets[train].mean(0), targets[train].std(0) + 1e-6
@@ -195,7 +210,8 @@ def main(argv: list[str] | None = None) -> None:
     train = scene < int(round(0.8 * args.scenes))
     results = [regress(name, frames, targets, train, args) for name in args.encoders]
     lines = [f"{len(frames)} frames ({int(train.sum())} train / {int((~train).sum())} test, split by scene); "
-             f"{args.steps} steps of batch {args.batch_size}, lr {args.learning_rate}, shift pad {args.pad}", "",
+             f"{args.steps} steps of batch {args.batch_size}, lr {args.learning_rate}, shift pad {args.pad}, "
+             f"{frames.shape[1]} px frames", "",
              "| feature | unit | std | "
              + " | ".join(f"{r['encoder']} RMSE | R^2 | R^2 on training frames" for r in results) + " |",
              "|---|---|---|" + "---|---|---|" * len(results)]  # fmt: skip
@@ -208,7 +224,8 @@ def main(argv: list[str] | None = None) -> None:
     table = "\n".join(lines)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = f"pixel_features_{args.scenes}x{args.rollouts}_{'-'.join(args.encoders)}_steps{args.steps}_pad{args.pad}"
+    stem = (f"pixel_features_{args.scenes}x{args.rollouts}_{'-'.join(args.encoders)}_steps{args.steps}"
+            f"_pad{args.pad}{_size_tag(args)}")  # fmt: skip
     (args.out / f"{stem}.md").write_text(table + "\n")
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1) + "\n")
 
