@@ -34,6 +34,8 @@ Pendulum-v1:
   tau: 0.01
   policy_kwargs: "dict(net_arch=[64, 64])"
 
+# From the 64 px camera: CnnPolicy is QT-Opt's PixelEncoder (dgql_sb3/qtopt/encoders.py), as for every
+# method of the pixel comparison. Not tuned and not run at scale yet (docs/results/pixels.md).
 DGQL/BinGrasp-v0:
   n_timesteps: 200000
   policy: CnnPolicy

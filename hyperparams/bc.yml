@@ -20,6 +20,8 @@ DGQL/MazeGrid-v0:
   <<: *grid
   demos: demos/mazegrid.npz
 
+# From the 64 px camera: CnnPolicy is QT-Opt's PixelEncoder (dgql_sb3/qtopt/encoders.py), as for every
+# method of the pixel comparison. Not tuned and not run at scale yet (docs/results/pixels.md).
 DGQL/BinGrasp-v0:
   n_timesteps: 5000
   policy: CnnPolicy

@@ -175,6 +175,30 @@ def test_keypoint_encoder_gives_two_numbers_per_channel_and_reads_frames_as_floa
         PixelEncoder(space, spatial_softmax="yes")  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("method", ["bc", "awac"])
+def test_bc_and_awac_image_policies_use_qtopts_pixel_encoder(method: str) -> None:
+    """The pixel comparison compares methods, not encoders: every image policy gets ``PixelEncoder``."""
+    from stable_baselines3.common.torch_layers import CombinedExtractor
+
+    from dgql_sb3.awac import policies as awac_policies
+    from dgql_sb3.bc import policies as bc_policies
+
+    module = {"bc": bc_policies, "awac": awac_policies}[method]
+    image = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+    actions = spaces.Box(-1, 1, (6,), np.float32)
+    with_vector = spaces.Dict({"image": image, "proprio": spaces.Box(-1, 1, (8,), np.float32)})
+    vectors_only = spaces.Dict({"a": spaces.Box(-1, 1, (3,), np.float32), "b": spaces.Box(-1, 1, (2,), np.float32)})
+    for policy_class, space, extractor in [(module.CnnPolicy, image, PixelEncoder),
+                                           (module.MultiInputPolicy, with_vector, PixelEncoder),
+                                           (module.MultiInputPolicy, vectors_only, CombinedExtractor)]:  # fmt: skip
+        policy = policy_class(space, actions, lambda _: 1e-3, net_arch=[8])
+        extractors = [m for m in policy.modules() if isinstance(m, (PixelEncoder, CombinedExtractor))]
+        assert extractors and all(type(m) is extractor for m in extractors), (policy_class, space)
+        obs = {k: th.as_tensor(v.sample()[None]) for k, v in space.spaces.items()} if isinstance(
+            space, spaces.Dict) else th.as_tensor(space.sample()[None])  # fmt: skip
+        assert policy._predict(obs, deterministic=True).shape == (1, 6)
+
+
 # -- the learner on the real env -----------------------------------------------------------------------
 @pytest.mark.robot
 def test_pixel_encoder_runs_once_per_observation_for_acting_and_for_the_targets_argmax() -> None:

@@ -25,6 +25,7 @@ from stable_baselines3.common.torch_layers import (
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from dgql_sb3.qtopt.encoders import PixelEncoder, has_image
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
@@ -267,7 +268,8 @@ MlpPolicy = AWACPolicy
 
 
 class CnnPolicy(AWACPolicy):
-    """:class:`AWACPolicy` with ``NatureCNN`` features extractors, for image observations."""
+    """:class:`AWACPolicy` with QT-Opt's :class:`~dgql_sb3.qtopt.encoders.PixelEncoder` (one for the actor, one
+    for the critic), for image observations (``features_extractor_class=NatureCNN``: SB3's Atari encoder)."""
 
     def __init__(
         self,
@@ -276,7 +278,7 @@ class CnnPolicy(AWACPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_class: type[BaseFeaturesExtractor] = PixelEncoder,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -292,7 +294,8 @@ class CnnPolicy(AWACPolicy):
 
 
 class MultiInputPolicy(AWACPolicy):
-    """:class:`AWACPolicy` with ``CombinedExtractor``s, for ``Dict`` observations."""
+    """:class:`AWACPolicy` for ``Dict`` observations: ``PixelEncoder``s when one entry is an image (the
+    other entries are concatenated to its features, as QT-Opt's), else SB3's ``CombinedExtractor``s."""
 
     def __init__(
         self,
@@ -301,7 +304,7 @@ class MultiInputPolicy(AWACPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -309,6 +312,8 @@ class MultiInputPolicy(AWACPolicy):
         n_critics: int = 2,
         log_std_init: float = -0.5,
     ) -> None:
+        if features_extractor_class is None:
+            features_extractor_class = PixelEncoder if has_image(observation_space) else CombinedExtractor
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
             features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,

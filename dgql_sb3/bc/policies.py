@@ -28,6 +28,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 from torch.nn import functional as F
 
+from dgql_sb3.qtopt.encoders import PixelEncoder, has_image
+
 
 class BCPolicy(BasePolicy):
     """Observation -> action network for behaviour cloning.
@@ -167,7 +169,8 @@ MlpPolicy = BCPolicy
 
 
 class CnnPolicy(BCPolicy):
-    """:class:`BCPolicy` with a ``NatureCNN`` features extractor, for image observations."""
+    """:class:`BCPolicy` with QT-Opt's :class:`~dgql_sb3.qtopt.encoders.PixelEncoder`, for image observations
+    (``features_extractor_class=NatureCNN`` gives SB3's Atari encoder instead)."""
 
     def __init__(
         self,
@@ -176,7 +179,7 @@ class CnnPolicy(BCPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        features_extractor_class: type[BaseFeaturesExtractor] = PixelEncoder,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
@@ -190,7 +193,8 @@ class CnnPolicy(BCPolicy):
 
 
 class MultiInputPolicy(BCPolicy):
-    """:class:`BCPolicy` with a ``CombinedExtractor``, for ``Dict`` observations."""
+    """:class:`BCPolicy` for ``Dict`` observations: a ``PixelEncoder`` when one entry is an image (the
+    other entries are concatenated to its features, as QT-Opt's), else SB3's ``CombinedExtractor``."""
 
     def __init__(
         self,
@@ -199,13 +203,15 @@ class MultiInputPolicy(BCPolicy):
         lr_schedule: Schedule,
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         features_extractor_kwargs: dict[str, Any] | None = None,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         sign_dims: list[int] | None = None,
     ) -> None:
+        if features_extractor_class is None:
+            features_extractor_class = PixelEncoder if has_image(observation_space) else CombinedExtractor
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
             features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, sign_dims,
