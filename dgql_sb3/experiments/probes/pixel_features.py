@@ -44,6 +44,7 @@ from torch import nn
 
 import dgql_envs
 from dgql_envs.bingrasp import BinGraspEnv
+from dgql_envs.bingrasp.task import BIN_CENTERS_XY, CAMERA_FOVY, CAMERA_POS, CAMERA_TARGET, TABLE_TOP_Z, look_at_xyaxes
 from dgql_envs.demos import load_demos
 from dgql_sb3.qtopt.encoders import DEFAULT_CONV_LAYERS, KEYPOINT_CONV_LAYERS, PixelEncoder, RandomShiftsAug
 
@@ -61,6 +62,10 @@ ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int, bool]] = {
     "keypoints": (KEYPOINT_CONV_LAYERS, 64, True),
 }
 NOISES = (0.0, 0.3, 0.6)
+#: Column of ``object dz`` in the targets (the nearest object's height relative to the grip point).
+OBJECT_DZ = [name for name, _, _ in FEATURES].index("object dz")
+#: Features reported per height third.
+OFFSET_FEATURES = ("object dx", "object dy")
 
 
 @dataclass
@@ -108,6 +113,29 @@ def features(env: BinGraspEnv) -> np.ndarray:
     finally:
         env.object_centric = object_centric
     return state[[index for _, index, _ in FEATURES]]
+
+
+def pixel_scale(image_size: int) -> list[tuple[float, float]]:
+    """Centimetres per pixel at each bin's centre (just above its floor) along world x and y.
+
+    A pinhole projection through the env's camera (:data:`~dgql_envs.bingrasp.task.CAMERA_POS`,
+    its target and vertical field of view) of the bin centre and points 1 cm from it.
+    """
+    right_up = look_at_xyaxes(CAMERA_POS, CAMERA_TARGET)
+    right, up = right_up[:3], right_up[3:]
+    forward = np.cross(up, right)
+    focal = (image_size / 2) / np.tan(np.radians(CAMERA_FOVY / 2))
+
+    def project(point: np.ndarray) -> np.ndarray:
+        offset = point - np.asarray(CAMERA_POS)
+        return focal * np.array([offset @ right, offset @ up]) / (offset @ forward)
+
+    scales = []
+    for x, y in BIN_CENTERS_XY:
+        centre = np.array([x, y, TABLE_TOP_Z + 0.02])
+        scales.append(tuple(float(0.01 * 100 / np.linalg.norm(project(centre + step) - project(centre)))
+                            for step in (np.array([0.01, 0, 0]), np.array([0, 0.01, 0]))))  # fmt: skip
+    return scales  # type: ignore[return-value]
 
 
 def _size_tag(args: Args) -> str:
@@ -191,13 +219,29 @@ def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarra
         squared = ((predicted * std + mean - truth) ** 2).mean(0)
         return np.sqrt(squared), 1.0 - squared / truth.var(0), truth.std(0)
 
-    rmse, r2, spread = scores(np.flatnonzero(~train))
+    test_rows = np.flatnonzero(~train)
+    rmse, r2, spread = scores(test_rows)
+    # the test frames in thirds by the grip's height above the object: where the hand is at the object
+    # (lowest third), the over-the-shoulder camera sees the hand on top of it
+    height = np.abs(targets[test_rows, OBJECT_DZ])
+    edges = np.quantile(height, [1 / 3, 2 / 3])
+    by_height = []
+    for part, (low, high) in enumerate(zip([-np.inf, *edges], [*edges, np.inf])):
+        inside = (height > low) & (height <= high)
+        part_rmse, part_r2, part_std = scores(test_rows[inside])
+        entry: dict[str, Any] = {"third": part, "height_m": [float(height[inside].min()), float(height[inside].max())],
+                                 "frames": int(inside.sum())}  # fmt: skip
+        for i, (feature, _, _) in enumerate(FEATURES):
+            if feature in OFFSET_FEATURES:
+                entry[feature] = {"rmse": float(part_rmse[i]), "r2": float(part_r2[i]), "std": float(part_std[i])}
+        by_height.append(entry)
     # R^2 on as many training frames: far above the test's = memorised scenes; as low = the frame lacks it
     _, train_r2, _ = scores(rng.choice(train_rows, min(len(train_rows), int((~train).sum())), replace=False))
     result: dict[str, Any] = {"encoder": name, "cpu_s": round(cpu_s, 1), "train_loss": loss.item(), "steps": args.steps,
                               "pad": args.pad}  # fmt: skip
     for (feature, _, _), *values in zip(FEATURES, rmse, r2, spread, train_r2):
         result[feature] = dict(zip(("rmse", "r2", "std", "train_r2"), map(float, values)))
+    result["by_height"] = by_height
     return result
 
 
@@ -219,6 +263,19 @@ def main(argv: list[str] | None = None) -> None:
         cells = " | ".join(f"{r[feature]['rmse']:.4f} | {r[feature]['r2']:.2f} | {r[feature]['train_r2']:.2f}"
                            for r in results)  # fmt: skip
         lines.append(f"| {feature} | {unit} | {results[0][feature]['std']:.4f} | {cells} |")
+    lines += ["", "The object's offset on the test frames by the grip's height above the object (thirds; "
+              "RMSE in m, the offset's own std, R^2):", "",
+              "| encoder | height (m) | frames | "
+              + " | ".join(f"{f} RMSE | std | R^2" for f in OFFSET_FEATURES) + " |",
+              "|---|---|---|" + "---|---|---|" * len(OFFSET_FEATURES)]  # fmt: skip
+    for r in results:
+        for part in r["by_height"]:
+            cells = " | ".join(f"{part[f]['rmse']:.4f} | {part[f]['std']:.4f} | {part[f]['r2']:.2f}"
+                               for f in OFFSET_FEATURES)  # fmt: skip
+            low, high = part["height_m"]
+            lines.append(f"| {r['encoder']} | {low:.3f}-{high:.3f} | {part['frames']} | {cells} |")
+    scales = ", ".join(f"{sx:.2f} / {sy:.2f}" for sx, sy in pixel_scale(frames.shape[1]))
+    lines += ["", f"One pixel of these frames at the three bins' centres (x / y, cm): {scales}."]
     lines.append("")
     lines.append("CPU-s per encoder: " + ", ".join(f"{r['encoder']} {r['cpu_s']}" for r in results))
     table = "\n".join(lines)
