@@ -284,8 +284,9 @@ def test_bad_pixel_input_is_refused_before_training() -> None:
         QTOpt("MlpPolicy", gym.make(STATE_ID), augmentation_pad=4)
     with pytest.raises(ValueError, match="lower buffer_size"):
         QTOpt("CnnPolicy", image_env, buffer_size=10**9, policy_kwargs=dict(TINY))
+    # a small buffer: the default 1,000,000 frames (~11.5 GiB) would be refused first on a loaded machine
     with pytest.raises(ValueError, match="do not fit a 64x64 image"):
-        QTOpt("CnnPolicy", image_env, policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(
+        QTOpt("CnnPolicy", image_env, buffer_size=200, policy_kwargs=dict(net_arch=[8], features_extractor_kwargs=dict(
             conv_layers=((4, 8, 8), (8, 16, 1)))))  # fmt: skip
 
 
