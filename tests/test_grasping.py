@@ -424,9 +424,13 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden(tmp_path: Pa
         assert summary and 0 <= float(summary.group(1)) <= 1 and float(summary.group(2)) in (0.0, 1.0)
 
 
-@pytest.mark.parametrize("method", ["dgql", "awac"])  # a curriculum (replay steps, stage), a demo buffer (offline)
-def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path: Path, capsys) -> None:
+# a curriculum (replay steps, stage), a demo buffer (offline); and a fresh clone of the demo-buffer job:
+# only the portable copy (no buffer) is there, so the buffer starts empty and the demos go in again
+@pytest.mark.parametrize(("method", "fresh_clone"), [("dgql", False), ("awac", False), ("awac", True)])
+def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, fresh_clone: bool, tmp_path: Path,
+                                                          capsys) -> None:  # fmt: skip
     import os
+    import shutil
     import signal
     import time
 
@@ -447,12 +451,20 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path:
     (saved,) = [json.loads(p.read_text()) for p in checkpoints.glob("*/state.json")]
     assert not list((tmp_path / "jobs").glob("*.json")), "the job ended before it was killed"
     assert 0 < saved["policy_steps"] <= saved["env_steps"] < budget
+    # Its portable copy: the same checkpoint without the buffer, outside the git-ignored .checkpoints/.
+    portable = tmp_path / "jobs" / "portable" / f"{method}__demos100__seed0"
+    (copy,) = grasping.checkpoint.complete_checkpoints(portable)
+    assert json.loads((copy / "state.json").read_text()) == saved and (copy / "model.zip").is_file()
+    assert not (copy / "buffer.pkl").exists() and (checkpoints / copy.name / "buffer.pkl").is_file()
+    if fresh_clone:  # what a fresh clone of a commit with the portable copy has
+        shutil.rmtree(checkpoints)
 
     # The rerun as the same command, in this process (its job still runs in a spawned worker, as any job does).
     grasping.main(arguments)
     assert "1 jobs: 0 finished (skipped), 1 to run" in capsys.readouterr().out
     result = json.loads((tmp_path / "jobs" / f"{method}__demos100__seed0.json").read_text())
-    assert result["resumes"] == [{key: saved[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
+    assert result["resumes"] == [{**{key: saved[key] for key in ("policy_steps", "env_steps", "cpu_s")},
+                                  "buffer": not fresh_clone}]  # fmt: skip
     assert result["curve"][: len(saved["curve"])] == saved["curve"]  # the checks before the cut are kept
     assert len(result["curve"]) > len(saved["curve"])  # and the resumed job checks again
     assert [steps for steps, _success in result["curve"]] == sorted({s for s, _ in result["curve"]})
@@ -467,4 +479,4 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, tmp_path:
         assert stages == sorted(stages, reverse=True)
     else:
         assert result["offline_gradient_steps"] == QUICK.offline_steps and result["replay_steps"] == 0
-    assert not checkpoints.exists()  # removed once the job file is written
+    assert not checkpoints.exists() and not portable.exists()  # removed once the job file is written

@@ -56,6 +56,7 @@ from dgql_sb3.experiments.grasping.jobs import (
     check_finished_job,
     checkpoint_folder,
     make_bc,
+    portable_folder,
     run_job,
     skip_finished_job,
 )
@@ -101,6 +102,6 @@ __all__ = [
     "add_seed_arguments", "check_finished_job", "checked_seed_list", "checkpoint_folder", "cost_estimate",
     "demo_path", "demo_seeds", "exit_when_orphaned", "full_demo_path", "held_out_seeds", "hyperparams",
     "is_shipped", "job_hyperparams", "load_job_result", "main", "make_bc", "observation_kwargs", "parse_args",
-    "plot", "preset_record", "record_missing_demo_set", "run_job", "run_local", "run_ray", "skip_finished_job",
-    "steps_to_success", "suite_jobs", "write_report",
+    "plot", "portable_folder", "preset_record", "record_missing_demo_set", "run_job", "run_local", "run_ray",
+    "skip_finished_job", "steps_to_success", "suite_jobs", "write_report",
 ]  # fmt: skip

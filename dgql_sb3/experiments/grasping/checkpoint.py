@@ -15,7 +15,16 @@ Rerunning the job resumes from the newest complete checkpoint; its result file l
 under ``"resumes"`` and the checkpoints are removed when it ends. A resumed job is not bit-identical
 to an uninterrupted one: its envs and random streams restart from new seeds (so the training
 scenes do not repeat), and what happened after the checkpoint (at most ``every`` env steps) is done
-again. A checkpoint is the size of the replay buffer (~100 MB for 200,000 state transitions).
+again. A checkpoint is the size of the replay buffer (~100 MB for 200,000 state transitions; GBs of
+frames for a pixel job), so ``.checkpoints/`` is ignored by git.
+
+**Portable copies**: each checkpoint is also copied, without its buffer, to
+``<out>/jobs/portable/<job>/<policy steps>/`` (model, statistics and ``state.json``: ~0.5 MB for a
+state job, a few MB for a pixel one), which can be committed. A fresh clone, which has no
+``.checkpoints/``, resumes from the portable copy: the model, its optimizer, the curriculum and the
+counters are where they were, the replay buffer starts empty (the demos of a demo-buffer method are
+added again) and the job collects ``learning_starts`` transitions at random before it trains again,
+as it did at its start. Its ``"resumes"`` entry says ``"buffer": false``.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +55,10 @@ def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
     os.replace(tmp, path)
 
 
+#: Files of a checkpoint that its portable copy keeps (all but the replay buffer).
+PORTABLE_FILES = ("model.zip", "vecnormalize.pkl", "state.json")
+
+
 def complete_checkpoints(folder: Path) -> list[Path]:
     """The checkpoints in ``folder`` whose ``state.json`` was written (the last file of one), oldest first."""
     if not folder.is_dir():
@@ -53,27 +67,50 @@ def complete_checkpoints(folder: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name))
 
 
+def write_portable_copy(checkpoint: Path, portable: Path) -> Path:
+    """Copy the complete checkpoint at ``checkpoint`` without its buffer to ``portable/<its name>/``.
+
+    Each file is written atomically, ``state.json`` last (so an interrupted copy is not complete);
+    older copies in ``portable`` are removed after it. Returns the copy's folder.
+    """
+    target = portable / checkpoint.name
+    target.mkdir(parents=True, exist_ok=True)
+    for name in PORTABLE_FILES:  # state.json is the last of them
+        source = checkpoint / name
+        if source.is_file():
+            _replace_atomically(target / name, partial(shutil.copyfile, source))
+    for old in complete_checkpoints(portable):
+        if old != target:
+            shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
 class JobCheckpoint:
     """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume.
 
     ``on_save`` is called with each new checkpoint's folder once it is complete (a Ray task ships it
-    to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`).
+    to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`). With ``portable``,
+    each checkpoint is also copied there without its buffer (:func:`write_portable_copy`), and
+    :meth:`latest` falls back to the newest copy where ``folder`` has no complete checkpoint.
     """
 
-    def __init__(self, folder: Path, identity: dict[str, Any], on_save: Callable[[Path], None] | None = None) -> None:
-        self.folder, self.on_save = folder, on_save
+    def __init__(self, folder: Path, identity: dict[str, Any], on_save: Callable[[Path], None] | None = None,
+                 portable: Path | None = None) -> None:  # fmt: skip
+        self.folder, self.on_save, self.portable = folder, on_save, portable
         self.identity = json.loads(json.dumps(identity, default=str))  # as it reads back from state.json
 
     def _complete(self) -> list[Path]:
         return complete_checkpoints(self.folder)
 
     def latest(self) -> tuple[Path, dict[str, Any]] | None:
-        """The newest complete checkpoint and its state, or ``None``.
+        """The newest complete checkpoint (else the newest portable copy) and its state, or ``None``.
 
         Raises:
             ValueError: the checkpoint was written with another preset or other YAML entries.
         """
         complete = self._complete()
+        if not complete and self.portable is not None:
+            complete = complete_checkpoints(self.portable)
         if not complete:
             return None
         path = complete[-1]
@@ -98,18 +135,23 @@ class JobCheckpoint:
                                                     **state})  # fmt: skip
         for old in self._complete()[:-1]:
             shutil.rmtree(old, ignore_errors=True)
+        if self.portable is not None:
+            write_portable_copy(path, self.portable)
         if self.on_save is not None:
             self.on_save(path)
         return path
 
     @staticmethod
     def restore(
-        path: Path, state: dict[str, Any], algo_cls: type[OffPolicyAlgorithm], env: VecEnv, device: str, seed: int
+        path: Path, state: dict[str, Any], algo_cls: type[OffPolicyAlgorithm], env: VecEnv, device: str, seed: int,
+        learning_starts: int = 100,
     ) -> tuple[OffPolicyAlgorithm, VecEnv]:
         """The model of the checkpoint at ``path`` on ``env`` behind its saved statistics (the env returned
         beside it), its buffer loaded.
 
-        ``seed`` reseeds the model's random streams (torch, numpy, its action space).
+        ``seed`` reseeds the model's random streams (torch, numpy, its action space). A portable copy
+        (no ``buffer.pkl``) gives an empty buffer: the model acts at random and does not train for the
+        next ``learning_starts`` policy steps (the entry's ``learning_starts``), as at a job's start.
         """
         if (path / "vecnormalize.pkl").is_file():
             env = VecNormalize.load(str(path / "vecnormalize.pkl"), env)
@@ -117,13 +159,19 @@ class JobCheckpoint:
         if model.num_timesteps != state["policy_steps"]:
             raise ValueError(f"{path / 'model.zip'} holds {model.num_timesteps} policy steps, its state.json "
                              f"{state['policy_steps']}: a damaged checkpoint; delete it")  # fmt: skip
-        model.load_replay_buffer(path / "buffer.pkl")
-        if hasattr(model, "_demos_added"):  # the buffer holds the demos already (DemoLearnerMixin)
-            model._demos_added = True
+        if (path / "buffer.pkl").is_file():
+            model.load_replay_buffer(path / "buffer.pkl")
+            if hasattr(model, "_demos_added"):  # the buffer holds the demos already (DemoLearnerMixin)
+                model._demos_added = True
+        else:  # a portable copy: collect anew before learning again (the demos are added again at learn())
+            model.learning_starts = model.num_timesteps + learning_starts
         model.seed = seed
         model.set_random_seed(seed)
         model._last_obs = None  # type: ignore[assignment]  # learn() resets the new envs
         return model, env
 
     def remove(self) -> None:
+        """Remove the checkpoints and the portable copies (the job's result file replaces them)."""
         shutil.rmtree(self.folder, ignore_errors=True)
+        if self.portable is not None:
+            shutil.rmtree(self.portable, ignore_errors=True)

@@ -62,11 +62,17 @@ def checkpoint_folder(out: Path, job: Job) -> Path:
     return out / "jobs" / ".checkpoints" / job.name
 
 
+def portable_folder(out: Path, job: Job) -> Path:
+    """Where a running job of ``out`` keeps the portable copies of its checkpoints (no buffer; committable)."""
+    return out / "jobs" / "portable" / job.name
+
+
 def skip_finished_job(out: Path, job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) -> None:
     """Check a finished job of ``out`` (:func:`check_finished_job`) and remove a checkpoint it left behind
     (a job cut off after its result file was written, before its cleanup)."""
     check_finished_job(out / "jobs" / f"{job.name}.json", job, preset, folder)
     shutil.rmtree(checkpoint_folder(out, job), ignore_errors=True)
+    shutil.rmtree(portable_folder(out, job), ignore_errors=True)
 
 
 class JobRecorder(BaseCallback):
@@ -177,8 +183,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     held-out ones (both for tuning: :mod:`dgql_sb3.experiments.grasping_tuning`).
 
     A job with env steps writes a checkpoint every ``checkpoint_every`` env steps (0: none) under
-    ``out/jobs/.checkpoints/<job>/`` and, when run again after it was cut off, resumes from the newest
-    one (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
+    ``out/jobs/.checkpoints/<job>/`` (a copy without the buffer under ``out/jobs/portable/<job>/``) and,
+    when run again after it was cut off, resumes from the newest one, else from the newest portable
+    copy (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
     ``on_checkpoint`` is called with each checkpoint's folder once it is written.
     """
     th.set_num_threads(1)
@@ -244,11 +251,12 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         checkpoint = JobCheckpoint(checkpoint_folder(out, job), {
             "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
             "true_start_scenes": seeds,
-        }, on_save=on_checkpoint)  # fmt: skip
+        }, on_save=on_checkpoint, portable=portable_folder(out, job))  # fmt: skip
         latest = checkpoint.latest() if checkpoint_every > 0 else None
         resumed = None if latest is None else latest[1]
-        if resumed is not None:
-            resumes = [*resumed["resumes"], {key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")}]
+        if latest is not None and resumed is not None:
+            resumes = [*resumed["resumes"], {**{key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")},
+                                             "buffer": (latest[0] / "buffer.pkl").is_file()}]  # fmt: skip
             cpu_start -= resumed["cpu_s"]  # CPU and wall time count over all the job's sittings
             start -= resumed["wall_s"]
         # A resumed job's envs and random streams start from new seeds: its training scenes do not repeat.
@@ -256,7 +264,8 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         env = make_vec_env(env_id, n_envs=1, seed=env_seed, env_kwargs=env_kwargs)
         normalize = normalize_kwargs(entry)
         if latest is not None:
-            model, env = JobCheckpoint.restore(latest[0], latest[1], algo_cls, env, preset.device, env_seed)
+            model, env = JobCheckpoint.restore(latest[0], latest[1], algo_cls, env, preset.device, env_seed,
+                                               learning_starts=int(entry.get("learning_starts", 100)))  # fmt: skip
         else:
             if normalize is not None:  # rl_zoo3's `normalize` key; true-start evaluations use its statistics
                 env = VecNormalize(env, **normalize)

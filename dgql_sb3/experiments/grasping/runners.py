@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
-from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, complete_checkpoints
-from dgql_sb3.experiments.grasping.jobs import checkpoint_folder, run_job
+from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, complete_checkpoints, write_portable_copy
+from dgql_sb3.experiments.grasping.jobs import checkpoint_folder, portable_folder, run_job
 from dgql_sb3.experiments.grasping.presets import Job, Preset
 from dgql_sb3.experiments.pool import exit_when_orphaned, run_in_processes
 
@@ -76,7 +76,9 @@ class _CheckpointStore:
         self.out = Path(out)
 
     def put(self, job_name: str, step: str, files: dict[str, bytes]) -> None:
-        _write_checkpoint(self.out / "jobs" / ".checkpoints" / job_name, step, files)
+        checkpoints = self.out / "jobs" / ".checkpoints" / job_name
+        _write_checkpoint(checkpoints, step, files)
+        write_portable_copy(checkpoints / step, self.out / "jobs" / "portable" / job_name)
 
 
 def _ray_job(job: Job, preset: Preset, node_out: Path, save_models: bool, checkpoint_every: int,
@@ -166,6 +168,7 @@ def run_ray(jobs: list[Job], preset: Preset, out: Path, address: str, workers: i
                 tmp.replace(out / "models" / name)
             write_json_atomically(out / "jobs" / f"{job.name}.json", result)
             shutil.rmtree(checkpoint_folder(out, job), ignore_errors=True)
+            shutil.rmtree(portable_folder(out, job), ignore_errors=True)
             on_done(job, None)
     finally:
         if started_here:
