@@ -46,6 +46,8 @@ _NEXT_NOT_STORED = -2
 
 #: The buffer refuses to start when its estimate exceeds this fraction of the available memory.
 MEMORY_FRACTION = 0.9
+#: Arrays with one row per transition slot: a buffer that is still filling pickles only its written rows.
+_ROW_ARRAYS = ("frames", "next_slot", "actions", "rewards", "dones", "timeouts")
 
 
 def available_memory_bytes() -> int | None:
@@ -272,6 +274,40 @@ class PixelReplayBuffer(ReplayBuffer):
         self._has_rows[:] = False
         self.side_frames = np.zeros((0, *self.stored_shape), dtype=np.uint8)
         self._free_slots = []
+
+    # -- pickling (save_replay_buffer, the grasping jobs' checkpoints) ------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        """The buffer's state with only the rows written so far while it is not full.
+
+        A pixel buffer is allocated at its full size (2.5 GB of frames for 200,000 64 px transitions);
+        a checkpoint of one that holds 20,000 of them is then ~250 MB, not 2.5 GB.
+        """
+        state = self.__dict__.copy()
+        if not self.full:
+            rows = self.pos
+            for name in _ROW_ARRAYS:
+                state[name] = state[name][:rows]
+            for name in ("vectors", "next_vectors"):
+                state[name] = {key: array[:rows] for key, array in state[name].items()}
+            state["_rows_saved"] = rows
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        rows = state.pop("_rows_saved", None)
+        self.__dict__.update(state)
+        if rows is None:
+            return
+
+        def full_size(array: np.ndarray, fill: int = 0) -> np.ndarray:
+            grown = np.full((self.buffer_size, *array.shape[1:]), fill, dtype=array.dtype) if fill else \
+                np.zeros((self.buffer_size, *array.shape[1:]), dtype=array.dtype)  # fmt: skip
+            grown[:rows] = array
+            return grown
+
+        for name in _ROW_ARRAYS:
+            setattr(self, name, full_size(getattr(self, name), _NEXT_IS_NEXT_ROW if name == "next_slot" else 0))
+        for name in ("vectors", "next_vectors"):
+            setattr(self, name, {key: full_size(array) for key, array in getattr(self, name).items()})
 
     # -- sampling ---------------------------------------------------------------------------------
     def _frames_to_torch(self, frames: np.ndarray) -> th.Tensor:

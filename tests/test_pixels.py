@@ -96,6 +96,41 @@ def test_buffer_keeps_the_next_frame_of_transitions_added_out_of_order() -> None
     assert buffer.side_frame_count() == 2
 
 
+@pytest.mark.parametrize("steps", [7, 40])  # still filling (only the written rows are pickled); wrapped around
+def test_a_pickled_buffer_holds_only_its_written_rows_and_loads_back_the_same(steps: int) -> None:
+    import pickle
+
+    space = spaces.Dict({"image": spaces.Box(0, 255, FRAME, np.uint8), "proprio": spaces.Box(-1, 1, (2,), np.float32)})
+    buffer = PixelReplayBuffer(32, space, spaces.Box(-1, 1, (2,), np.float32), device="cpu")
+    frames = _frames(steps + 1, seed=4)
+    for step in range(steps):
+        obs = {"image": frames[step][None], "proprio": np.full((1, 2), step, np.float32)}
+        nxt = {"image": frames[step + 1][None], "proprio": np.full((1, 2), step + 1, np.float32)}
+        buffer.add(obs, nxt, np.full((1, 2), step / steps), np.ones(1), np.array([step % 5 == 4]),
+                   [{"TimeLimit.truncated": step % 10 == 9}])  # fmt: skip
+    data = pickle.dumps(buffer)
+    loaded = pickle.loads(data)
+    frame_bytes = int(np.prod(FRAME))
+    if steps < 32:
+        assert len(data) < (steps + 8) * frame_bytes + 32 * 64, "a filling buffer pickles its written rows only"
+    else:
+        assert len(data) > 32 * frame_bytes
+    assert (loaded.pos, loaded.full, loaded.size()) == (buffer.pos, buffer.full, buffer.size())
+    for name in ("frames", "next_slot", "actions", "rewards", "dones", "timeouts"):
+        assert getattr(loaded, name).shape == getattr(buffer, name).shape
+        assert np.array_equal(getattr(loaded, name), getattr(buffer, name)), name
+    for key in ("proprio",):
+        assert np.array_equal(loaded.vectors[key], buffer.vectors[key])
+        assert np.array_equal(loaded.next_vectors[key], buffer.next_vectors[key])
+    rows = np.arange(buffer.size())
+    assert np.array_equal(loaded.next_frames(rows, np.zeros_like(rows)), buffer.next_frames(rows, np.zeros_like(rows)))
+    # it goes on filling as the original does
+    for target in (buffer, loaded):
+        obs = {"image": frames[0][None], "proprio": np.zeros((1, 2), np.float32)}
+        target.add(obs, obs, np.zeros((1, 2)), np.zeros(1), np.array([False]), [{}])
+    assert np.array_equal(loaded.frames, buffer.frames) and loaded.pos == buffer.pos
+
+
 def test_dict_observations_store_the_image_as_frames_and_the_vectors_as_sb3_does() -> None:
     space = spaces.Dict({"image": spaces.Box(0, 255, FRAME, np.uint8), "proprio": spaces.Box(-1, 1, (2,), np.float32)})
     buffer = PixelReplayBuffer(10, space, spaces.Box(-1, 1, (2,), np.float32), device="cpu")

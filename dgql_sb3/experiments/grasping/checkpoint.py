@@ -15,8 +15,8 @@ Rerunning the job resumes from the newest complete checkpoint; its result file l
 under ``"resumes"`` and the checkpoints are removed when it ends. A resumed job is not bit-identical
 to an uninterrupted one: its envs and random streams restart from new seeds (so the training
 scenes do not repeat), and what happened after the checkpoint (at most ``every`` env steps) is done
-again. A checkpoint is the size of the replay buffer (~100 MB for 200,000 state transitions; GBs of
-frames for a pixel job), so ``.checkpoints/`` is ignored by git.
+again. A checkpoint is the size of the replay buffer (~100 MB for 200,000 state transitions; ~12 KB
+per 64 px frame written so far for a pixel job), so ``.checkpoints/`` is ignored by git.
 
 **Portable copies**: each checkpoint is also copied, without its buffer, to
 ``<out>/jobs/portable/<job>/<policy steps>/`` (model, statistics and ``state.json``: ~0.5 MB for a
