@@ -51,6 +51,9 @@ def test_a_job_killed_on_one_node_resumes_on_another_from_the_drivers_checkpoint
         steps = [int(p.name) for p in checkpoints.iterdir() if (p / "state.json").is_file()]
         assert len(steps) == 1 and steps[0] >= 1  # the driver keeps the newest complete checkpoint
         assert {p.name for p in (checkpoints / str(steps[0])).iterdir()} >= {"model.zip", "buffer.pkl", "state.json"}
+        # and its portable copy (no buffer), for a fresh clone of the driver's out
+        portable = out / "jobs" / "portable" / job.name / str(steps[0])
+        assert {p.name for p in portable.iterdir()} == {"model.zip", "vecnormalize.pkl", "state.json"}
 
         # Node 2 has nothing of the job: it resumes from the checkpoint the driver sends it.
         done.clear()
@@ -62,5 +65,6 @@ def test_a_job_killed_on_one_node_resumes_on_another_from_the_drivers_checkpoint
         assert result["env_steps"] >= preset.budget and result["final_eval"]["scenes"] == preset.final_eval_scenes
         assert (out / "models" / f"{job.name}.zip").is_file()  # the model reached the driver
         assert not checkpoints.exists()  # the finished job's checkpoints are gone from the driver
+        assert not (out / "jobs" / "portable" / job.name).exists()
     finally:
         ray.shutdown()
