@@ -91,7 +91,8 @@ class JobCheckpoint:
     ``on_save`` is called with each new checkpoint's folder once it is complete (a Ray task ships it
     to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`). With ``portable``,
     each checkpoint is also copied there without its buffer (:func:`write_portable_copy`), and
-    :meth:`latest` falls back to the newest copy where ``folder`` has no complete checkpoint.
+    :meth:`latest` takes the newest copy where it is newer than ``folder``'s checkpoints (a fresh clone
+    has none of them).
     """
 
     def __init__(self, folder: Path, identity: dict[str, Any], on_save: Callable[[Path], None] | None = None,
@@ -103,17 +104,18 @@ class JobCheckpoint:
         return complete_checkpoints(self.folder)
 
     def latest(self) -> tuple[Path, dict[str, Any]] | None:
-        """The newest complete checkpoint (else the newest portable copy) and its state, or ``None``.
+        """The newest complete checkpoint or portable copy (the checkpoint, with its buffer, at equal
+        steps) and its state, or ``None``.
 
         Raises:
             ValueError: the checkpoint was written with another preset or other YAML entries.
         """
-        complete = self._complete()
-        if not complete and self.portable is not None:
-            complete = complete_checkpoints(self.portable)
-        if not complete:
+        candidates = self._complete()[-1:]
+        if self.portable is not None:
+            candidates += complete_checkpoints(self.portable)[-1:]
+        if not candidates:
             return None
-        path = complete[-1]
+        path = max(candidates, key=lambda p: (int(p.name), (p / "buffer.pkl").is_file()))
         state: dict[str, Any] = json.loads((path / "state.json").read_text())
         if state.get("identity") != self.identity:
             raise ValueError(
