@@ -122,7 +122,7 @@ def write_json_atomically(path: Path, payload: dict[str, Any]) -> None:
         raise
 
 
-def _replace_atomically(path: Path, write: Any) -> None:
+def replace_atomically(path: Path, write: Any) -> None:
     """``write(tmp)`` then rename over ``path``: a reader never sees half a file."""
     tmp = path.with_name(f".{path.stem}.tmp{''.join(path.suffixes[-1:])}")
     write(tmp)
@@ -232,11 +232,11 @@ class RunRecorder(BaseCallback):
     def checkpoint(self) -> None:
         """Model, statistics and buffer (each written atomically), then the JSON that names their counts."""
         out, model = self.args.out, self.model
-        _replace_atomically(out.with_suffix(".zip"), model.save)
+        replace_atomically(out.with_suffix(".zip"), model.save)
         vec_normalize = model.get_vec_normalize_env()
         if vec_normalize is not None:
-            _replace_atomically(out.with_suffix(".vecnormalize.pkl"), lambda tmp: vec_normalize.save(str(tmp)))
-        _replace_atomically(out.with_suffix(".buffer.pkl"), model.save_replay_buffer)  # type: ignore[attr-defined]
+            replace_atomically(out.with_suffix(".vecnormalize.pkl"), lambda tmp: vec_normalize.save(str(tmp)))
+        replace_atomically(out.with_suffix(".buffer.pkl"), model.save_replay_buffer)  # type: ignore[attr-defined]
         wall = self.wall()
         self._last_checkpoint = wall
         self.save({

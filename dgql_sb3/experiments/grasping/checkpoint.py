@@ -30,9 +30,8 @@ as it did at its start. Its ``"resumes"`` entry says ``"buffer": false``.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -40,19 +39,13 @@ from typing import Any
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from dgql_sb3.experiments.bingrasp_run import write_json_atomically
+from dgql_sb3.experiments.bingrasp_run import replace_atomically
 
 #: Env steps between a job's checkpoints (``--checkpoint-every``; 0 turns them off).
 CHECKPOINT_EVERY = 50_000
 #: A resumed job's envs and random streams are seeded ``job seed + RESUME_SEED_STRIDE x resumes``:
 #: new scenes, still far below the held-out (1,000,000 on) and validation (2,000,000 on) scene seeds.
 RESUME_SEED_STRIDE = 100_000
-
-
-def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 #: Files of a checkpoint that its portable copy keeps (all but the replay buffer).
@@ -67,22 +60,29 @@ def complete_checkpoints(folder: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name))
 
 
-def write_portable_copy(checkpoint: Path, portable: Path) -> Path:
-    """Copy the complete checkpoint at ``checkpoint`` without its buffer to ``portable/<its name>/``.
+def write_step_folder(folder: Path, step: int | str, files: Mapping[str, Callable[[Path], Any]]) -> Path:
+    """One checkpoint's files into ``folder/<step>/``: ``files[name](tmp)`` writes each, atomically,
+    ``state.json`` last (what makes the checkpoint complete); the older step folders in ``folder`` are
+    removed after it. Returns the step's folder.
 
-    Each file is written atomically, ``state.json`` last (so an interrupted copy is not complete);
-    older copies in ``portable`` are removed after it. Returns the copy's folder.
+    The one writer of the job checkpoints, their portable copies and the ones a Ray task ships.
     """
-    target = portable / checkpoint.name
+    target = folder / str(step)
     target.mkdir(parents=True, exist_ok=True)
-    for name in PORTABLE_FILES:  # state.json is the last of them
-        source = checkpoint / name
-        if source.is_file():
-            _replace_atomically(target / name, partial(shutil.copyfile, source))
-    for old in complete_checkpoints(portable):
-        if old != target:
+    for name in sorted(files, key=lambda name: name == "state.json"):
+        replace_atomically(target / name, files[name])
+    for old in folder.iterdir():
+        if old.is_dir() and old.name.isdigit() and int(old.name) < int(step):
             shutil.rmtree(old, ignore_errors=True)
     return target
+
+
+def write_portable_copy(checkpoint: Path, portable: Path) -> Path:
+    """Copy the complete checkpoint at ``checkpoint`` without its buffer to ``portable/<its name>/``
+    (:func:`write_step_folder`: an interrupted copy is not complete, older copies are removed)."""
+    files = {name: partial(shutil.copyfile, checkpoint / name) for name in PORTABLE_FILES
+             if (checkpoint / name).is_file()}  # fmt: skip
+    return write_step_folder(portable, checkpoint.name, files)
 
 
 class JobCheckpoint:
@@ -126,17 +126,13 @@ class JobCheckpoint:
 
     def save(self, model: OffPolicyAlgorithm, state: dict[str, Any]) -> Path:
         """Model, statistics and buffer, then ``state.json``; older checkpoints are removed after it."""
-        path = self.folder / str(model.num_timesteps)
-        path.mkdir(parents=True, exist_ok=True)
-        _replace_atomically(path / "model.zip", model.save)
+        files: dict[str, Callable[[Path], Any]] = {"model.zip": model.save, "buffer.pkl": model.save_replay_buffer}
         statistics = model.get_vec_normalize_env()
         if statistics is not None:
-            _replace_atomically(path / "vecnormalize.pkl", lambda tmp: statistics.save(str(tmp)))
-        _replace_atomically(path / "buffer.pkl", model.save_replay_buffer)
-        write_json_atomically(path / "state.json", {"identity": self.identity, "policy_steps": model.num_timesteps,
-                                                    **state})  # fmt: skip
-        for old in self._complete()[:-1]:
-            shutil.rmtree(old, ignore_errors=True)
+            files["vecnormalize.pkl"] = lambda tmp: statistics.save(str(tmp))
+        payload = {"identity": self.identity, "policy_steps": model.num_timesteps, **state}
+        files["state.json"] = lambda tmp: tmp.write_text(json.dumps(payload, indent=1))
+        path = write_step_folder(self.folder, model.num_timesteps, files)
         if self.portable is not None:
             write_portable_copy(path, self.portable)
         if self.on_save is not None:

@@ -8,11 +8,17 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
-from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, complete_checkpoints, write_portable_copy
+from dgql_sb3.experiments.grasping.checkpoint import (
+    CHECKPOINT_EVERY,
+    complete_checkpoints,
+    write_portable_copy,
+    write_step_folder,
+)
 from dgql_sb3.experiments.grasping.jobs import checkpoint_folder, portable_folder, run_job
 from dgql_sb3.experiments.grasping.presets import Job, Preset
 from dgql_sb3.experiments.pool import exit_when_orphaned, run_in_processes
@@ -51,17 +57,8 @@ def _read_folder(folder: Path) -> dict[str, bytes]:
 
 
 def _write_checkpoint(checkpoints: Path, step: str, files: dict[str, bytes]) -> None:
-    """One checkpoint's files into ``checkpoints/<step>/``, ``state.json`` last (what makes it complete),
-    each atomically; older checkpoints are removed after it."""
-    target = checkpoints / step
-    target.mkdir(parents=True, exist_ok=True)
-    for name in sorted(files, key=lambda name: name == "state.json"):
-        tmp = target / f".{name}.tmp"
-        tmp.write_bytes(files[name])
-        tmp.replace(target / name)
-    for old in checkpoints.iterdir():
-        if old.is_dir() and old.name.isdigit() and int(old.name) < int(step):
-            shutil.rmtree(old, ignore_errors=True)
+    """A shipped checkpoint's files (name -> bytes) into ``checkpoints/<step>/`` (:func:`write_step_folder`)."""
+    write_step_folder(checkpoints, step, {name: partial(Path.write_bytes, data=data) for name, data in files.items()})
 
 
 def _latest_checkpoint(checkpoints: Path) -> tuple[str, dict[str, bytes]] | None:
