@@ -141,6 +141,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="std (action units) of the Gaussian noise added to the executed dx, dy, dz, dyaw (DART); "
         "the expert's own actions are stored as labels (default 0: noiseless, no labels)",
     )  # fmt: skip
+    grasp.add_argument(
+        "--expert-target", choices=("clearance", "nearest"), default="clearance",
+        help="the object the expert grasps: the one with the most finger clearance (default, the shipped sets) "
+        "or the one horizontally nearest the grip point at the reset (the observation's object block)",
+    )  # fmt: skip
     grasp.add_argument("--noise-probability", type=float, default=1.0, help="share of steps perturbed (default 1)")
     grasp.add_argument("--grip-flip", type=float, default=0.0, help="chance per step of a flipped gripper command")
     grasp.add_argument("--noise-seed", type=int, default=0, help="seed of the execution noise (with each scene's)")
@@ -181,10 +186,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
         suffix = "" if noise is None else f"_dart{args.execution_noise:g}"
+        suffix += "" if args.expert_target == "clearance" else f"_{args.expert_target}"
         out = args.out or default_dir / f"bingrasp_{args.episodes}{suffix}.npz"
         chunks = out.with_name(out.name + ".chunks") if args.chunk_size > 0 else None
         demo_set = record_demo_set(args.episodes, seed=args.seed, arm_drive=args.arm_drive, noise=noise,
-                                   chunk_dir=chunks, chunk_size=max(args.chunk_size, 1))  # fmt: skip
+                                   chunk_dir=chunks, chunk_size=max(args.chunk_size, 1),
+                                   target=args.expert_target)  # fmt: skip
         path = save_demos(demo_set, out)
         if chunks is not None:
             remove_chunks(chunks)

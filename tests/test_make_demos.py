@@ -131,3 +131,37 @@ def test_execution_noise_is_reproducible_per_scene_and_bad_noise_is_refused(caps
     with pytest.raises(SystemExit):
         main(["bingrasp", "--episodes", "1", "--execution-noise", "-1", "--out", "x.npz"])
     assert "execution noise std must be a finite number >= 0" in capsys.readouterr().err
+
+
+# -- the expert's target: the object with the most clearance (default) or the observed nearest one ----------
+@pytest.mark.robot
+def test_the_nearest_target_expert_grasps_the_observed_object_and_is_recorded_as_such(tmp_path):
+    from dgql_envs.bingrasp.env import BinGraspEnv
+    from dgql_envs.bingrasp.expert import ScriptedGraspExpert, record_demo_set
+
+    env = BinGraspEnv(observation="state")
+    plans = {}
+    for target in ("clearance", "nearest"):
+        chosen = []
+        for seed in range(6):
+            env.reset(seed=seed)
+            expert = ScriptedGraspExpert(env, target)
+            expert.reset()
+            chosen.append((expert._plan.index, env.nearest_object()))
+        plans[target] = chosen
+    assert all(plan == nearest for plan, nearest in plans["nearest"])
+    assert any(plan != nearest for plan, nearest in plans["clearance"]), "the default picks by clearance"
+    with pytest.raises(ValueError, match="target must be one of"):
+        ScriptedGraspExpert(env, "farthest")
+    env.close()
+    out = tmp_path / "nearest.npz"
+    main(["bingrasp", "--episodes", "2", "--seed", "0", "--expert-target", "nearest", "--chunk-size", "1",
+          "--out", str(out)])  # fmt: skip
+    demo_set = load_demos(out)
+    assert demo_set.extras["expert_target"] == "nearest" and len(demo_set) == 2 and not demo_set.has_expert_actions
+    assert "expert_target" not in load_demos(dgql_envs.shipped_demos("bingrasp_100.npz")).extras
+    # Chunks of one target are not continued by a recording with the other.
+    chunks = tmp_path / "chunks"
+    record_demo_set(1, seed=0, progress=False, chunk_dir=chunks, chunk_size=1, target="nearest")
+    with pytest.raises(ValueError, match="belongs to another recording"):
+        record_demo_set(2, seed=0, progress=False, chunk_dir=chunks, chunk_size=1)

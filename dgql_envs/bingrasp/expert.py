@@ -45,6 +45,8 @@ _CLOSE_STEPS = 7
 MOTION_DIMS = (0, 1, 2, 3)
 #: The gripper command's action dimension (read by sign).
 GRIP_DIM = 4
+#: How the expert picks the object to grasp (:class:`ScriptedGraspExpert`'s ``target``).
+EXPERT_TARGETS = ("clearance", "nearest")
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,16 @@ class ScriptedGraspExpert:
 
     Args:
         env: the (unwrapped) env to act in; the expert reads its simulator state.
+        target: which object it grasps. ``"clearance"`` (the default, the expert of the shipped
+            sets): of all objects and candidate yaws, the one with the most room around the open
+            fingers. ``"nearest"``: the object horizontally nearest the grip point at the reset (the
+            one the object-centric observation block describes all along), its yaw still chosen by
+            clearance. A clone cannot read the clearance choice from an observation (it is an
+            argmax over the other objects and the bin walls: ``expert_observability``'s probe), it
+            can read the nearest object.
+
+    Raises:
+        ValueError: ``target`` is not one of :data:`EXPERT_TARGETS`.
 
     Example:
         >>> env = BinGraspEnv(observation="state")
@@ -154,8 +166,11 @@ class ScriptedGraspExpert:
         1.0
     """
 
-    def __init__(self, env: BinGraspEnv) -> None:
+    def __init__(self, env: BinGraspEnv, target: str = "clearance") -> None:
+        if target not in EXPERT_TARGETS:
+            raise ValueError(f"target must be one of {EXPERT_TARGETS}, got {target!r}")
         self.env = env
+        self.target = target
         self._phase = "above"
         self._phase_steps = 0
         self._plan: _Plan | None = None
@@ -170,7 +185,9 @@ class ScriptedGraspExpert:
         positions = self.env.task.object_positions()
         quats = np.array(self.env._data.xquat[self.env.task.object_body_ids])
         best: tuple[float, _Plan] | None = None
-        for index, spec in enumerate(OBJECT_SPECS):
+        chosen = range(len(OBJECT_SPECS)) if self.target == "clearance" else [self.env.nearest_object()]
+        for index in chosen:
+            spec = OBJECT_SPECS[index]
             for yaw in self._candidate_yaws(spec, quats[index]):
                 # Clearance first; a centimetre of it is worth a radian of wrist turning.
                 clearance = self._finger_clearance(index, yaw, positions) - 0.01 * abs(yaw - self.env.grip_yaw)
@@ -278,15 +295,18 @@ class ExpertEpisode:
     initial_state: np.ndarray
 
 
-def record_expert_episode(env: BinGraspEnv, seed: int, noise: ExecutionNoise | None = None) -> ExpertEpisode:
-    """One expert episode from ``env.reset(seed=seed)``, its executed actions perturbed by ``noise``.
+def record_expert_episode(
+    env: BinGraspEnv, seed: int, noise: ExecutionNoise | None = None, target: str = "clearance"
+) -> ExpertEpisode:
+    """One expert episode from ``env.reset(seed=seed)``, its executed actions perturbed by ``noise``
+    (``target``: :class:`ScriptedGraspExpert`'s).
 
     The expert acts on the state the perturbed actions led to (it reads the simulator after every
     step), so a noisy episode shows the expert correcting its course.
     """
     env.reset(seed=seed)
     initial_state = env.capture_state()
-    expert = ScriptedGraspExpert(env)
+    expert = ScriptedGraspExpert(env, target)
     expert.reset()
     rng = noise.rng(seed) if noise is not None and noise.active else None
     actions, labels, rewards = [], [], []
@@ -338,6 +358,7 @@ def record_demo_set(
     noise: ExecutionNoise | None = None,
     chunk_dir: str | os.PathLike[str] | None = None,
     chunk_size: int = 500,
+    target: str = "clearance",
 ) -> DemoSet:
     """Expert demos of ``DGQL/BinGrasp-v0`` from scenes ``seed, seed + 1, ...``, successes only.
 
@@ -361,10 +382,12 @@ def record_demo_set(
             saved there as a demo set of their own, and a run given a folder that already holds
             chunks of the same recording continues after them. ``None``: all in memory.
         chunk_size: demos per chunk, >= 1.
+        target: how the expert picks its object (:class:`ScriptedGraspExpert`); a set of the
+            non-default ``"nearest"`` records it in ``extras["expert_target"]``.
 
     Raises:
-        ValueError: bad counts, or ``chunk_dir`` holds chunks of another recording (other noise,
-            seed, arm drive or time limit).
+        ValueError: bad counts or ``target``, or ``chunk_dir`` holds chunks of another recording
+            (other noise, expert target, seed, arm drive or time limit).
     """
     import dgql_envs
     from dgql_envs.bingrasp import DEMO_ENV_ID
@@ -374,6 +397,8 @@ def record_demo_set(
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if target not in EXPERT_TARGETS:
+        raise ValueError(f"target must be one of {EXPERT_TARGETS}, got {target!r}")
     noise = noise if noise is not None and noise.active else None
     env = BinGraspEnv(observation="state", time_limit=time_limit, arm_drive=arm_drive)
     env_kwargs = {"time_limit": time_limit, "arm_drive": arm_drive}
@@ -383,6 +408,7 @@ def record_demo_set(
         "mujoco_version": mujoco.__version__,
         "initial_state": "mj_getState(mjSTATE_INTEGRATION)",
         **({} if noise is None else noise.describe()),
+        **({} if target == "clearance" else {"expert_target": target}),
     }
 
     def demo_set(demos: list[Demo] | tuple[Demo, ...], next_seed: int) -> DemoSet:
@@ -403,7 +429,7 @@ def record_demo_set(
     if chunks is not None:
         demos, next_seed = _load_chunks(chunks, seed, env_kwargs, extras)
     try:
-        _record_into(demos, num_demos, next_seed, env, noise, progress,
+        _record_into(demos, num_demos, next_seed, env, noise, target, progress,
                      None if chunks is None
                      else lambda batch, first, end: _save_chunk(chunks, batch, first, end, demo_set),
                      chunk_size)  # fmt: skip
@@ -419,6 +445,7 @@ def _record_into(
     next_seed: int,
     env: BinGraspEnv,
     noise: ExecutionNoise | None,
+    target: str,
     progress: bool,
     save_chunk: Callable[[list[Demo], int, int], None] | None,
     chunk_size: int,
@@ -434,7 +461,7 @@ def _record_into(
         while len(demos) < num_demos:
             reset_seed = next_seed
             next_seed += 1
-            episode = record_expert_episode(env, reset_seed, noise)
+            episode = record_expert_episode(env, reset_seed, noise, target)
             if not episode.success:
                 continue
             demo = Demo(
@@ -483,7 +510,7 @@ def _load_chunks(
             raise ValueError(f"{folder} has chunk files out of sequence ({path.name} is number {index}); "
                              "give a folder of one recording")  # fmt: skip
         chunk = load_demos(path)
-        keys = {*extras, *(key for key in chunk.extras if key.startswith("execution_noise"))}
+        keys = {*extras, *(key for key in chunk.extras if key.startswith("execution_noise") or key == "expert_target")}
         recorded = {key: chunk.extras.get(key) for key in keys}
         if dict(chunk.env_kwargs) != env_kwargs or recorded != extras or chunk.extras.get("first_seed") != str(seed):
             raise ValueError(

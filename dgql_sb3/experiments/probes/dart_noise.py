@@ -1,7 +1,7 @@
 """DART probe: how noise injected into the expert's execution while recording changes BC on BinGrasp.
 
 ``python -m dgql_sb3.experiments.probes.dart_noise [--noises 0 0.1 0.2 0.3] [--variants mse sign]
-[--seeds 0] [--demos 200] [--scenes 200] [--out dart_noise]``
+[--seeds 0] [--demos 200] [--scenes 200] [--expert-target clearance] [--out dart_noise]``
 
 For each noise level ``sigma`` (the std, in action units, of the Gaussian added to the executed
 ``dx, dy, dz, dyaw``; :class:`dgql_envs.bingrasp.expert.ExecutionNoise`) the probe records a set
@@ -16,6 +16,11 @@ kwargs), and measures the clone:
   (in no set), the RMS error of the clone's action against the expert's per dimension, how often
   its grip sign agrees, and how often it closes at the expert's close step. DART's rule sets the
   execution noise near this error of the clone trained without noise.
+
+``--expert-target nearest`` records every set (also at ``sigma = 0``) and the open-loop demos with
+the expert that grasps the object nearest the grip point at the reset, the one the observation's
+object block shows (:class:`dgql_envs.bingrasp.expert.ScriptedGraspExpert`), instead of the one
+with the most finger clearance.
 
 Variants: ``mse`` (the entry as it is, learning the expert's labels), ``sign`` (grip and terminate
 learnt as classification: ``policy_kwargs.sign_dims=[4, 5]``), ``executed`` (learning the executed,
@@ -67,6 +72,7 @@ class Args:
     error_demos: int = 50
     error_seed: int = 4_000_000
     offline_steps: int | None = None  # None: the entry's n_timesteps x gradient_steps
+    expert_target: str = "clearance"
     out: Path = Path("dart_noise")
 
 
@@ -81,6 +87,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--error-demos", type=int, default=Args.error_demos, help="expert demos of the open-loop error")
     parser.add_argument("--error-seed", type=int, default=Args.error_seed, help="their first scene")
     parser.add_argument("--offline-steps", type=int, default=None, help="BC updates (default: the entry's)")
+    parser.add_argument("--expert-target", choices=("clearance", "nearest"), default=Args.expert_target,
+                        help="how the expert picks its object (ScriptedGraspExpert's target)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Args.out)
     args = Args(**vars(parser.parse_args(argv)))
     if any(sigma < 0 for sigma in args.noises):
@@ -97,6 +105,11 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def target_suffix(args: Args) -> str:
+    """The file-name suffix of a set, run or row of ``args.expert_target`` (none for the default)."""
+    return "" if args.expert_target == "clearance" else f"_{args.expert_target}"
+
+
 def observation_kwargs() -> dict[str, Any]:
     """The env kwargs every grasping method sees (``qtopt.yml``'s plain entry, as the suite reads them)."""
     return dict(read_hyperparams("qtopt", PLAIN_ID).get("env_kwargs", {}))
@@ -107,15 +120,16 @@ def demo_set_for(sigma: float, args: Args) -> tuple[Path, dict[str, Any]]:
     from dgql_envs.bingrasp.expert import ExecutionNoise, record_demo_set
 
     shipped = Path(dgql_envs.DEMOS_DIR) / f"bingrasp_{args.demos}.npz"
-    if sigma == 0 and shipped.is_file():
+    if sigma == 0 and shipped.is_file() and args.expert_target == "clearance":
         return shipped, {"recorded": "shipped"}
-    path = args.out / "sets" / f"bingrasp_{args.demos}_dart{sigma:g}.npz"
+    path = args.out / "sets" / f"bingrasp_{args.demos}_dart{sigma:g}{target_suffix(args)}.npz"
     info_path = path.with_suffix(".json")
     if not path.is_file():
         wall, cpu = time.perf_counter(), time.process_time()
         noise = ExecutionNoise(sigma) if sigma > 0 else None
         chunks = path.with_name(path.name + ".chunks")
-        demo_set = record_demo_set(args.demos, seed=0, noise=noise, chunk_dir=chunks, chunk_size=100)
+        demo_set = record_demo_set(args.demos, seed=0, noise=noise, chunk_dir=chunks, chunk_size=100,
+                                   target=args.expert_target)  # fmt: skip
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         demo_set.save(path)
         remove_chunks(chunks)
@@ -128,9 +142,9 @@ def error_transitions(args: Args, observation: dict[str, Any]) -> Any:
     """Transitions of ``args.error_demos`` noiseless expert demos of scenes in no set (their states and actions)."""
     from dgql_envs.bingrasp.expert import record_demo_set
 
-    path = args.out / "sets" / f"expert_{args.error_demos}_from{args.error_seed}.npz"
+    path = args.out / "sets" / f"expert_{args.error_demos}_from{args.error_seed}{target_suffix(args)}.npz"
     if not path.is_file():
-        record_demo_set(args.error_demos, seed=args.error_seed, progress=False).save(path)
+        record_demo_set(args.error_demos, seed=args.error_seed, progress=False, target=args.expert_target).save(path)
     return demo_transitions(path, PLAIN_ID, observation)
 
 
@@ -185,7 +199,8 @@ def run_one(sigma: float, variant: str, seed: int, args: Args, observation: dict
     result = final_evaluation(model, gym.make(PLAIN_ID, **observation), scenes=args.scenes,
                               first_seed=args.first_seed, demo_seeds=[d.reset_seed for d in demo_set])  # fmt: skip
     return {
-        "sigma": sigma, "variant": variant, "seed": seed, "demos": len(demo_set), "demo_file": str(path),
+        "sigma": sigma, "variant": variant, "seed": seed, "expert_target": args.expert_target,
+        "demos": len(demo_set), "demo_file": str(path),
         "labels": "expert_actions" if demo_set.has_expert_actions and variant != "executed" else "actions",
         "offline_steps": steps, "final_eval": result.record(), "open_loop": errors,
         "train_cpu_s": round(train_cpu, 1), "eval_cpu_s": round(time.process_time() - cpu, 1),
@@ -198,22 +213,23 @@ def run_one(sigma: float, variant: str, seed: int, args: Args, observation: dict
 def table(results: list[dict[str, Any]]) -> str:
     """One row per (noise, variant): success per seed and mean, the open-loop error, the recording."""
     rows = [
-        "| execution noise sigma | BC variant | seeds | held-out success per seed (mean ± std) | scenes | "
-        "expert success while recording | mean demo length | clone RMS error dx/dy/dz/dyaw (expert states) | "
+        "| expert target | execution noise sigma | BC variant | seeds | held-out success per seed (mean ± std) | "
+        "scenes | expert success while recording | mean demo length | clone RMS error dx/dy/dz/dyaw (expert states) | "
         "grip sign agrees | closes at the expert's close | CPU-s per run (train + eval) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    groups: dict[tuple[float, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
     for result in results:
-        groups.setdefault((result["sigma"], result["variant"]), []).append(result)
-    for (sigma, variant), runs in sorted(groups.items()):
+        key = (result.get("expert_target", "clearance"), result["sigma"], result["variant"])
+        groups.setdefault(key, []).append(result)
+    for (target, sigma, variant), runs in sorted(groups.items()):
         runs.sort(key=lambda r: r["seed"])
         success = [r["final_eval"]["success"] for r in runs]
         rms = np.mean([[r["open_loop"]["rms_error"][n] for n in DIM_NAMES[:4]] for r in runs], axis=0)
         rate = runs[0]["recording"].get("expert_success_rate", "shipped")
         cpu = np.mean([r["train_cpu_s"] + r["eval_cpu_s"] for r in runs])
         rows.append(
-            f"| {sigma:g} | {variant} | {len(runs)} | {', '.join(f'{s:.3f}' for s in success)} "
+            f"| {target} | {sigma:g} | {variant} | {len(runs)} | {', '.join(f'{s:.3f}' for s in success)} "
             f"({np.mean(success):.3f} ± {np.std(success):.3f}) | {runs[0]['final_eval']['scenes']} | {rate} | "
             f"{runs[0]['mean_demo_length']:.1f} | {' / '.join(f'{x:.3f}' for x in rms)} | "
             f"{np.mean([r['open_loop']['grip_sign_agrees'] for r in runs]):.3f} | "
@@ -231,7 +247,7 @@ def main(argv: list[str] | None = None) -> None:
     for seed in args.seeds:
         for variant in args.variants:
             for sigma in args.noises:
-                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}.json"
+                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}{target_suffix(args)}.json"
                 if path.is_file():
                     continue
                 result = run_one(sigma, variant, seed, args, observation, errors_of)
