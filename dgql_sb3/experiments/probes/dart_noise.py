@@ -211,25 +211,27 @@ def run_one(sigma: float, variant: str, seed: int, args: Args, observation: dict
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    """One row per (noise, variant): success per seed and mean, the open-loop error, the recording."""
+    """One row per (demos, expert target, noise, variant): success per seed and mean, the open-loop error,
+    the recording."""
     rows = [
-        "| expert target | execution noise sigma | BC variant | seeds | held-out success per seed (mean ± std) | "
-        "scenes | expert success while recording | mean demo length | clone RMS error dx/dy/dz/dyaw (expert states) | "
+        "| demos | expert target | execution noise sigma | BC variant | seeds | "
+        "held-out success per seed (mean ± std) | scenes | expert success while recording | mean demo length | "
+        "clone RMS error dx/dy/dz/dyaw (expert states) | "
         "grip sign agrees | closes at the expert's close | CPU-s per run (train + eval) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    groups: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[int, str, float, str], list[dict[str, Any]]] = {}
     for result in results:
-        key = (result.get("expert_target", "clearance"), result["sigma"], result["variant"])
+        key = (result["demos"], result.get("expert_target", "clearance"), result["sigma"], result["variant"])
         groups.setdefault(key, []).append(result)
-    for (target, sigma, variant), runs in sorted(groups.items()):
+    for (demos, target, sigma, variant), runs in sorted(groups.items()):
         runs.sort(key=lambda r: r["seed"])
         success = [r["final_eval"]["success"] for r in runs]
         rms = np.mean([[r["open_loop"]["rms_error"][n] for n in DIM_NAMES[:4]] for r in runs], axis=0)
         rate = runs[0]["recording"].get("expert_success_rate", "shipped")
         cpu = np.mean([r["train_cpu_s"] + r["eval_cpu_s"] for r in runs])
         rows.append(
-            f"| {target} | {sigma:g} | {variant} | {len(runs)} | {', '.join(f'{s:.3f}' for s in success)} "
+            f"| {demos} | {target} | {sigma:g} | {variant} | {len(runs)} | {', '.join(f'{s:.3f}' for s in success)} "
             f"({np.mean(success):.3f} ± {np.std(success):.3f}) | {runs[0]['final_eval']['scenes']} | {rate} | "
             f"{runs[0]['mean_demo_length']:.1f} | {' / '.join(f'{x:.3f}' for x in rms)} | "
             f"{np.mean([r['open_loop']['grip_sign_agrees'] for r in runs]):.3f} | "
@@ -247,7 +249,8 @@ def main(argv: list[str] | None = None) -> None:
     for seed in args.seeds:
         for variant in args.variants:
             for sigma in args.noises:
-                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}{target_suffix(args)}.json"
+                demos = "" if args.demos == Args.demos else f"__demos{args.demos}"  # the first runs' names
+                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}{demos}{target_suffix(args)}.json"
                 if path.is_file():
                     continue
                 result = run_one(sigma, variant, seed, args, observation, errors_of)
