@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("dgql_envs.bingrasp._robosuite")  # robosuite, quietly; skips without the robot extra
@@ -318,6 +319,25 @@ def test_an_unshipped_demo_set_is_recorded_once_and_its_scenes_checked(tmp_path:
     assert grasping.held_out_seeds(QUICK, [path])[0] == 1_000_000
     with pytest.raises(SystemExit, match="preset cpu has no condition .'demos20000'."):
         grasping.main(["--conditions", "demos20000", "--out", str(tmp_path)])
+    # The nearest-target expert's 20,000-demo set is recorded on demand as well, by that expert.
+    monkeypatch.setitem(grasping.DEMO_FILES, "nearest20000", "bingrasp_2_nearest.npz")
+    nearest = dgql_envs.load_demos(grasping.record_missing_demo_set("nearest20000", tmp_path))
+    shipped = dgql_envs.load_demos(dgql_envs.shipped_demos("bingrasp_100_nearest.npz"))
+    assert nearest.extras["expert_target"] == "nearest" == shipped.extras["expert_target"]
+    for recorded, prefix in zip(nearest.demos, shipped.demos[:2], strict=True):  # the shipped sets are its prefixes
+        np.testing.assert_array_equal(recorded.actions, prefix.actions)
+
+
+def test_the_nearest_target_conditions_read_their_own_sets_in_the_cpu_preset_only() -> None:
+    cpu, quick = grasping.PRESETS["cpu"], grasping.PRESETS["quick"]
+    assert set(grasping.NEAREST_CONDITIONS) <= set(cpu.conditions) and "demos20000" not in cpu.conditions
+    assert not set(grasping.NEAREST_CONDITIONS) & set(quick.conditions)
+    for condition in ("nearest100", "nearest200", "nearest1000", "nearest2000"):
+        path = grasping.full_demo_path(condition, Path("unused"))
+        demo_set = dgql_envs.load_demos(path)
+        assert path.name == f"bingrasp_{len(demo_set)}_nearest.npz" and demo_set.extras["expert_target"] == "nearest"
+    jobs = {job.name for job in grasping.suite_jobs(grasping.METHODS, ["nearest100", "nearest200"], 1, cpu.suite)}
+    assert jobs == {"bc__nearest100__seed0", *(f"{m}__nearest200__seed0" for m in grasping.FIGURE5_METHODS)}
 
 
 def test_every_method_sees_the_same_observation(tmp_path: Path) -> None:

@@ -27,7 +27,10 @@ Conditions: ``demos100`` (Figure 2b; 2a is read from its DGQL jobs), ``demos1000
 replay id); Figure 5: the guide at 100 demos (beside DGQL in 2b), then the guide against the
 offline-online methods (BC, CQL, AWAC) at 200 and 2,000 demos (``demos200``, ``demos2000``, shipped
 sets) and, in the paper preset, 20,000 (``demos20000``: not shipped, recorded by the scripted expert
-into ``<out>/jobs/.demos/`` before the first job that needs it).
+into ``<out>/jobs/.demos/`` before the first job that needs it). ``nearest100`` ... ``nearest20000``:
+the same demo counts recorded by the expert that grasps the object the observation describes
+(``ScriptedGraspExpert(target="nearest")``; 100 to 2,000 shipped, 20,000 recorded on demand, in the
+cpu preset too): BC beside Figure 2's conditions, and Figure 5 again.
 
 Budget and accounting: one env-step budget for every method, where env steps = policy steps +
 replayed (or guide) steps + curriculum-evaluation steps; each is recorded apart, with the offline
@@ -68,6 +71,7 @@ from dgql_sb3.experiments.grasping.presets import (
     HYPERPARAMS_DIR,
     METHOD_ENTRIES,
     METHODS,
+    NEAREST_CONDITIONS,
     PRESETS,
     SUITE,
     Job,
@@ -97,11 +101,11 @@ from dgql_sb3.experiments.grasping.runners import exit_when_orphaned, run_local,
 
 __all__ = [
     "CHECKPOINT_EVERY", "CONDITIONS", "DEMO_FILES", "FIGURE5_METHODS", "HELD_OUT_SEED_START", "HYPERPARAMS_DIR",
-    "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "PRESETS", "RESULT_VERSION", "RESUME_SEED_STRIDE", "RUN_KEYS",
-    "SUITE", "Args", "Job", "JobCheckpoint", "JobRecorder", "Preset", "add_checkpoint_argument",
-    "add_seed_arguments", "check_finished_job", "checked_seed_list", "checkpoint_folder", "cost_estimate",
-    "demo_path", "demo_seeds", "exit_when_orphaned", "full_demo_path", "held_out_seeds", "hyperparams",
-    "is_shipped", "job_hyperparams", "load_job_result", "main", "make_bc", "observation_kwargs", "parse_args",
-    "plot", "portable_folder", "preset_record", "record_missing_demo_set", "run_job", "run_local", "run_ray",
-    "skip_finished_job", "steps_to_success", "suite_jobs", "write_report",
+    "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "NEAREST_CONDITIONS", "PRESETS", "RESULT_VERSION",
+    "RESUME_SEED_STRIDE", "RUN_KEYS", "SUITE", "Args", "Job", "JobCheckpoint", "JobRecorder", "Preset",
+    "add_checkpoint_argument", "add_seed_arguments", "check_finished_job", "checked_seed_list", "checkpoint_folder",
+    "cost_estimate", "demo_path", "demo_seeds", "exit_when_orphaned", "full_demo_path", "held_out_seeds",
+    "hyperparams", "is_shipped", "job_hyperparams", "load_job_result", "main", "make_bc", "observation_kwargs",
+    "parse_args", "plot", "portable_folder", "preset_record", "record_missing_demo_set", "run_job", "run_local",
+    "run_ray", "skip_finished_job", "steps_to_success", "suite_jobs", "write_report",
 ]  # fmt: skip

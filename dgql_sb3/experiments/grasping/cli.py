@@ -88,7 +88,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         nargs="+",
         choices=CONDITIONS,
         default=None,
-        help="run only these conditions (default: all of the preset's; demos20000: paper preset only)",
+        help="run only these conditions (default: all of the preset's; demos20000: paper preset only; "
+        "nearest*: the nearest-target expert's sets)",
     )
     parser.add_argument(
         "--budget",

@@ -21,7 +21,12 @@ from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, read_hyperparams
 
 METHODS = ("dgql", "qtopt", "bc", "cql", "awac", "guide", "sac")
-CONDITIONS = ("demos100", "demos1000", "scenes100", "demos200", "demos2000", "demos20000")
+#: The conditions of the first suite, whose sets the clearance expert recorded (the shipped ``bingrasp_N.npz``).
+CLEARANCE_CONDITIONS = ("demos100", "demos1000", "scenes100", "demos200", "demos2000", "demos20000")
+#: The same demo counts recorded by the expert that grasps the object the observation shows
+#: (``ScriptedGraspExpert(target="nearest")``, ``bingrasp_N_nearest.npz``): a BC worth following (issue 42).
+NEAREST_CONDITIONS = ("nearest100", "nearest1000", "nearest200", "nearest2000", "nearest20000")
+CONDITIONS = CLEARANCE_CONDITIONS + NEAREST_CONDITIONS
 #: Figure 5's offline-online comparison: the BC guide against the methods that learn from demos directly.
 FIGURE5_METHODS = ("guide", "bc", "cql", "awac")
 #: Which methods run in which condition, in the issue's order (2b and 2a, 2d, 2c, then Figure 5).
@@ -33,6 +38,12 @@ SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("demos200", FIGURE5_METHODS),
     ("demos2000", FIGURE5_METHODS),
     ("demos20000", FIGURE5_METHODS),
+    # BC beside Figure 2's conditions, then Figure 5 again, with the nearest-target expert's demos.
+    ("nearest100", ("bc",)),
+    ("nearest1000", ("bc",)),
+    ("nearest200", FIGURE5_METHODS),
+    ("nearest2000", FIGURE5_METHODS),
+    ("nearest20000", FIGURE5_METHODS),
 )
 #: The pixel suite (issue 41): does DGQL learn from the camera? DGQL first, then QT-Opt, AWAC and BC at
 #: 100 demos; DGQL at 1,000 demos.
@@ -40,10 +51,11 @@ PIXEL_SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("demos100", ("dgql", "qtopt", "awac", "bc")),
     ("demos1000", ("dgql",)),
 )
-#: Scripted-expert demo sets from scene seeds 0, 1, 2, ...: each is a prefix of the larger ones.
+#: Scripted-expert demo sets from scene seeds 0, 1, 2, ...: each is a prefix of the larger ones of its expert.
 DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz",
               "demos200": "bingrasp_200.npz", "demos2000": "bingrasp_2000.npz",
-              "demos20000": "bingrasp_20000.npz"}  # fmt: skip
+              "demos20000": "bingrasp_20000.npz",
+              **{c: f"bingrasp_{c.removeprefix('nearest')}_nearest.npz" for c in NEAREST_CONDITIONS}}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,8 @@ class Preset:
     offline_steps: int | None = None  # AWAC's offline steps and BC's gradient steps
     curriculum_eval_freq: int | None = None
     curriculum_eval_episodes: int | None = None
-    #: The conditions the preset runs (the 20,000-demo set is recorded on demand: the paper preset only).
+    #: The conditions the preset runs (the clearance expert's 20,000-demo set is recorded on demand: the
+    #: paper preset only; the nearest-target expert's, ~2,000 CPU-s, in the cpu preset too).
     conditions: tuple[str, ...] = tuple(c for c in CONDITIONS if c != "demos20000")
     #: Which methods run in which condition, in order.
     suite: tuple[tuple[str, tuple[str, ...]], ...] = SUITE
@@ -89,7 +102,8 @@ PRESETS = {
     "quick": Preset("quick", "DGQL/BinGraspState-v0", "DGQL/BinGraspStateReplay-v0", budget=400,
                     true_start_every=200, true_start_episodes=1, demo_limit=4, net_arch=(8,), batch_size=16,
                     learning_starts=40, buffer_size=2_000, offline_steps=10, curriculum_eval_freq=10,
-                    curriculum_eval_episodes=1, final_eval_scenes=2),
+                    curriculum_eval_episodes=1, final_eval_scenes=2,
+                    conditions=tuple(c for c in CLEARANCE_CONDITIONS if c != "demos20000")),
 }  # fmt: skip
 #: Where each preset's suite writes by default.
 PRESET_OUT = {"cpu": Path("docs/grasping"), "pixels": Path("docs/grasping/pixels"),
@@ -150,15 +164,17 @@ def full_demo_path(condition: str, cache: Path) -> Path:
 
 
 def record_missing_demo_set(condition: str, cache: Path) -> Path:
-    """Record an unshipped set (scene seeds 0, 1, ...: the shipped sets are its prefixes) once, atomically."""
+    """Record an unshipped set (scene seeds 0, 1, ...: the shipped sets of its expert are its prefixes) once,
+    atomically; ``bingrasp_N_nearest.npz`` with the nearest-target expert."""
     name = DEMO_FILES[condition]
     if is_shipped(name) or (cache / name).is_file():
         return full_demo_path(condition, cache)
     from dgql_envs.bingrasp.expert import record_demo_set  # imports robosuite
 
-    episodes = int(name.removeprefix("bingrasp_").removesuffix(".npz"))
+    count, _, target = name.removeprefix("bingrasp_").removesuffix(".npz").partition("_")
+    episodes = int(count)
     print(f"{condition}: recording {episodes:,} scripted-expert demos into {cache / name} (once)", flush=True)
-    return Path(record_demo_set(episodes, seed=0).save(cache / name))
+    return Path(record_demo_set(episodes, seed=0, target=target or "clearance").save(cache / name))
 
 
 def demo_path(preset: Preset, condition: str, cache: Path) -> Path:

@@ -182,8 +182,11 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
         ("2d: 1000 demos", ("demos1000",), ("dgql", "bc", "cql", "awac")),
         ("5a: BC guide (JSRL) vs offline-online, 200 demos", ("demos200",), FIGURE5_METHODS),
         ("5b: the same with more demos", ("demos2000", "demos20000"), FIGURE5_METHODS),
+        ("BC, nearest-target expert's demos (100, 1,000)", ("nearest100", "nearest1000"), ("bc",)),
+        ("5a/5b, nearest-target expert's demos (200, 2,000, 20,000)", ("nearest200", "nearest2000", "nearest20000"),
+         FIGURE5_METHODS),
     ]
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    fig, axes = plt.subplots(3, 3, figsize=(15, 12))
     grid = np.linspace(0, preset.budget, 200)
     colors = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
     first = axes.flat[0]
@@ -204,7 +207,7 @@ def plot(path: Path, runs: list[dict[str, Any]], preset: Preset) -> None:
             stage_axis.legend(fontsize=8, loc="upper right")
     first.set(title="2a: DGQL, 100 demos")
     for axis, (title, conditions, methods) in zip(axes.flat[1:], panels, strict=False):
-        for condition, linestyle in zip(conditions, ("-", "--"), strict=False):
+        for condition, linestyle in zip(conditions, ("-", "--", ":"), strict=False):
             for method in methods:
                 group = [r for r in runs if r["method"] == method and r["condition"] == condition]
                 if not group:
