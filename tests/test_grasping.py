@@ -500,3 +500,27 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, fresh_clo
     else:
         assert result["offline_gradient_steps"] == QUICK.offline_steps and result["replay_steps"] == 0
     assert not checkpoints.exists() and not portable.exists()  # removed once the job file is written
+
+
+def test_a_job_of_a_preset_that_has_gained_conditions_still_belongs_to_it(tmp_path: Path) -> None:
+    from dgql_sb3.experiments.grasping.checkpoint import JobCheckpoint
+    from dgql_sb3.experiments.grasping.presets import job_identity, preset_matches
+
+    cpu = grasping.PRESETS["cpu"]
+    before = grasping.preset_record(cpu)  # as a job file from before the nearest* conditions holds it
+    before["conditions"] = [c for c in before["conditions"] if c in grasping.presets.CLEARANCE_CONDITIONS]
+    before["suite"] = [block for block in before["suite"] if block[0] in before["conditions"]]
+    assert preset_matches(before, cpu)
+    assert not preset_matches({**before, "conditions": [*before["conditions"], "demos20000"]}, cpu)  # not cpu's
+    assert not preset_matches({**before, "budget": 100_000}, cpu)  # how the job ran: still strict
+    # A checkpoint written with the older preset resumes; one of another budget is refused.
+    identity = {"job": "bc__demos100__seed0", "preset": grasping.preset_record(cpu)}
+    older = {**identity, "preset": before}
+    assert job_identity(older) == job_identity(identity)
+    folder = tmp_path / "checkpoints" / "1000"
+    folder.mkdir(parents=True)
+    (folder / "state.json").write_text(json.dumps({"identity": older, "policy_steps": 1000}))
+    assert JobCheckpoint(tmp_path / "checkpoints", identity).latest() is not None
+    (folder / "state.json").write_text(json.dumps({"identity": {**older, "preset": {**before, "budget": 1}}}))
+    with pytest.raises(ValueError, match="another preset or other YAML entries"):
+        JobCheckpoint(tmp_path / "checkpoints", identity).latest()

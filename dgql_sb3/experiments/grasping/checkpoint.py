@@ -40,6 +40,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from dgql_sb3.experiments.bingrasp_run import replace_atomically
+from dgql_sb3.experiments.grasping.presets import job_identity
 
 #: Env steps between a job's checkpoints (``--checkpoint-every``; 0 turns them off).
 CHECKPOINT_EVERY = 50_000
@@ -86,7 +87,8 @@ def write_portable_copy(checkpoint: Path, portable: Path) -> Path:
 
 
 class JobCheckpoint:
-    """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume.
+    """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume
+    (but for the preset's suite fields: :func:`~dgql_sb3.experiments.grasping.presets.job_identity`).
 
     ``on_save`` is called with each new checkpoint's folder once it is complete (a Ray task ships it
     to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`). With ``portable``,
@@ -117,7 +119,7 @@ class JobCheckpoint:
             return None
         path = max(candidates, key=lambda p: (int(p.name), (p / "buffer.pkl").is_file()))
         state: dict[str, Any] = json.loads((path / "state.json").read_text())
-        if state.get("identity") != self.identity:
+        if job_identity(state.get("identity") or {}) != job_identity(self.identity):
             raise ValueError(
                 f"{path} is a checkpoint of this job with another preset or other YAML entries than now; "
                 f"delete {self.folder} to start the job anew"

@@ -257,21 +257,43 @@ def preset_record(preset: Preset) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(preset)))  # type: ignore[no-any-return]
 
 
+#: Preset fields that say which jobs a suite runs, not how a job runs: a job file or checkpoint written
+#: before its preset gained conditions (the ``nearest*`` ones) still belongs to it.
+SUITE_FIELDS = ("conditions", "suite")
+
+
+def _holds(current: list[Any], recorded: list[Any]) -> bool:
+    """Whether every condition (or suite block) of ``recorded`` is one of ``current``'s."""
+    return all(item in current for item in recorded)
+
+
 def preset_matches(recorded: dict[str, Any], preset: Preset) -> bool:
     """Whether a job file's recorded preset is ``preset``.
 
     A field the preset gained after the file was written (absent from ``recorded``) matches when the
     preset holds that field's default: the job ran as the default says (e.g. the ``cpu`` suite's jobs
-    from before ``suite`` and ``final_eval_scenes`` existed).
+    from before ``suite`` and ``final_eval_scenes`` existed). The :data:`SUITE_FIELDS` match when the
+    preset still holds every condition and suite block recorded (it may have gained more).
     """
     current = preset_record(preset)
     defaults = {f.name: f.default for f in dataclasses.fields(Preset) if f.default is not dataclasses.MISSING}
     if any(key not in current for key in recorded):
         return False
     for key, value in current.items():
-        if key in recorded:
+        if key in SUITE_FIELDS:
+            if key in recorded and not _holds(value, recorded[key]):
+                return False
+        elif key in recorded:
             if recorded[key] != value:
                 return False
         elif key not in defaults or json.loads(json.dumps(defaults[key])) != value:
             return False
     return True
+
+
+def job_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's identity without its preset's :data:`SUITE_FIELDS` (what two checkpoints of one job share)."""
+    preset = identity.get("preset")
+    if not isinstance(preset, dict):
+        return identity
+    return {**identity, "preset": {k: v for k, v in preset.items() if k not in SUITE_FIELDS}}
