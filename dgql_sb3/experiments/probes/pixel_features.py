@@ -12,7 +12,9 @@ This probe asks, without RL, whether the learner's encoder *can* read those inpu
    scene with Gaussian noise (std ``0, 0.3, 0.6`` on ``dx, dy, dz, dyaw``, one rollout per level, the
    grip flipped on 10% of the noisy steps), so the frames cover the demos' states and states near
    them. Each frame is stored with the state id's features of that moment (grip position, finger
-   opening, grip command, the nearest object's position relative to the grip point, its height).
+   opening, grip command, the nearest object's position relative to the grip point, its height)
+   and with every object's position, so that the offset of the object the noiseless demo lifts (one
+   per scene: the nearest object's block switches objects as the grip moves) is a target too.
 2. **Regression**: the QT-Opt pixel encoder (:class:`dgql_sb3.qtopt.encoders.PixelEncoder`, with
    the recommended entry's random shifts) plus a linear head is trained to predict the standardized
    features (MSE, Adam) on the frames of the first 80% of scenes and tested on the rest.
@@ -54,6 +56,16 @@ FEATURES: tuple[tuple[str, int, str], ...] = (
     ("finger joint", 5, "m"), ("grip command", 7, "+-1"),
     ("object dx", 50, "m"), ("object dy", 51, "m"), ("object dz", 52, "m"),
 )  # fmt: skip
+#: Targets of the object the scene's noiseless demo lifts (one object per scene, so unlike the nearest
+#: object's block they never jump to another object mid-episode): its offset from the grip point and
+#: its own position on the table. Computed from the frames' object positions by :func:`grasped_targets`.
+GRASPED_FEATURES: tuple[tuple[str, str], ...] = (
+    ("grasped dx", "m"),
+    ("grasped dy", "m"),
+    ("grasped dz", "m"),
+    ("grasped x", "m"),
+    ("grasped y", "m"),
+)
 #: Encoder variants: ``(conv_layers, trunk_dim, spatial_softmax)``.
 ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int, bool]] = {
     "default": (DEFAULT_CONV_LAYERS, 64, False),
@@ -64,8 +76,10 @@ ENCODERS: dict[str, tuple[tuple[tuple[int, int, int], ...], int, bool]] = {
 NOISES = (0.0, 0.3, 0.6)
 #: Column of ``object dz`` in the targets (the nearest object's height relative to the grip point).
 OBJECT_DZ = [name for name, _, _ in FEATURES].index("object dz")
+#: Every target's name and unit, in the targets' column order.
+TARGETS: tuple[tuple[str, str], ...] = (*((name, unit) for name, _, unit in FEATURES), *GRASPED_FEATURES)
 #: Features reported per height third.
-OFFSET_FEATURES = ("object dx", "object dy")
+OFFSET_FEATURES = ("object dx", "object dy", "grasped dx", "grasped dy")
 
 
 @dataclass
@@ -143,12 +157,27 @@ def _size_tag(args: Args) -> str:
     return "" if args.image_size == 64 else f"_{args.image_size}px"
 
 
+def grasped_targets(features: np.ndarray, objects: np.ndarray, grasped: np.ndarray, scene: np.ndarray) -> np.ndarray:
+    """``(N, 5)`` :data:`GRASPED_FEATURES` of each frame: the lifted object's offset from the grip point, its x, y.
+
+    ``features`` are the frames' :data:`FEATURES` (the grip position first), ``objects`` ``(N, O, 3)``
+    the objects' positions, ``grasped`` ``(scenes,)`` the object each scene's noiseless demo lifts.
+    """
+    target = objects[np.arange(len(objects)), grasped[scene]]
+    return np.concatenate([target - features[:, :3], target[:, :2]], axis=1).astype(np.float32)
+
+
 def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Frames ``(N, S, S, 3) uint8``, their features ``(N, F)`` and scene index ``(N,)``, cached."""
-    cache = args.out / f"pixel_features_frames_{args.scenes}x{args.rollouts}{_size_tag(args)}.npz"
+    """Frames ``(N, S, S, 3) uint8``, their targets ``(N, F)`` (:data:`FEATURES` then :data:`GRASPED_FEATURES`)
+    and scene index ``(N,)``, cached."""
+    cache = args.out / f"pixel_features_frames_v2_{args.scenes}x{args.rollouts}{_size_tag(args)}.npz"
     if cache.exists():
         with np.load(cache) as data:
-            return data["frames"], data["features"], data["scene"]
+            targets = np.concatenate(
+                [data["features"], grasped_targets(data["features"], data["objects"], data["grasped"], data["scene"])],
+                axis=1,
+            )
+            return data["frames"], targets, data["scene"]
     demos = load_demos(dgql_envs.shipped_demos(args.demo_set)).demos
     if len(demos) < args.scenes:
         raise SystemExit(f"{args.demo_set} has {len(demos)} demos; --scenes {args.scenes} needs a larger set")
@@ -157,11 +186,14 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(args.seed)
     frames: list[np.ndarray] = []
     targets: list[np.ndarray] = []
+    objects: list[np.ndarray] = []
     scene: list[int] = []
+    grasped = np.zeros(len(demos), dtype=np.int64)
 
     def keep(obs: np.ndarray, index: int) -> None:
         frames.append(obs)
         targets.append(features(env))
+        objects.append(env.task.object_positions())
         scene.append(index)
 
     for index, demo in enumerate(demos):
@@ -179,13 +211,18 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 if terminated or truncated:
                     break
                 keep(obs, index)
+            if sigma == 0:  # the exact replay ends holding the demo's object: the highest one
+                grasped[index] = int(np.argmax(env.task.object_positions()[:, 2]))
     env.close()
-    result = np.stack(frames), np.stack(targets).astype(np.float32), np.array(scene)
+    stacked = np.stack(targets).astype(np.float32)
+    raw = {"frames": np.stack(frames), "features": stacked, "scene": np.array(scene),
+           "objects": np.stack(objects).astype(np.float32), "grasped": grasped}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=args.out, suffix=".npz", delete=False) as handle:
-        np.savez_compressed(handle, frames=result[0], features=result[1], scene=result[2])
+        np.savez_compressed(handle, **raw)  # type: ignore[arg-type]
     os.replace(handle.name, cache)
-    return result
+    extra = grasped_targets(raw["features"], raw["objects"], grasped, raw["scene"])
+    return raw["frames"], np.concatenate([stacked, extra], axis=1), raw["scene"]
 
 
 def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarray, args: Args) -> dict[str, Any]:
@@ -231,7 +268,7 @@ def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarra
         part_rmse, part_r2, part_std = scores(test_rows[inside])
         entry: dict[str, Any] = {"third": part, "height_m": [float(height[inside].min()), float(height[inside].max())],
                                  "frames": int(inside.sum())}  # fmt: skip
-        for i, (feature, _, _) in enumerate(FEATURES):
+        for i, (feature, _) in enumerate(TARGETS):
             if feature in OFFSET_FEATURES:
                 entry[feature] = {"rmse": float(part_rmse[i]), "r2": float(part_r2[i]), "std": float(part_std[i])}
         by_height.append(entry)
@@ -239,7 +276,7 @@ def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarra
     _, train_r2, _ = scores(rng.choice(train_rows, min(len(train_rows), int((~train).sum())), replace=False))
     result: dict[str, Any] = {"encoder": name, "cpu_s": round(cpu_s, 1), "train_loss": loss.item(), "steps": args.steps,
                               "pad": args.pad}  # fmt: skip
-    for (feature, _, _), *values in zip(FEATURES, rmse, r2, spread, train_r2):
+    for (feature, _), *values in zip(TARGETS, rmse, r2, spread, train_r2):
         result[feature] = dict(zip(("rmse", "r2", "std", "train_r2"), map(float, values)))
     result["by_height"] = by_height
     return result
@@ -259,7 +296,7 @@ def main(argv: list[str] | None = None) -> None:
              "| feature | unit | std | "
              + " | ".join(f"{r['encoder']} RMSE | R^2 | R^2 on training frames" for r in results) + " |",
              "|---|---|---|" + "---|---|---|" * len(results)]  # fmt: skip
-    for feature, _, unit in FEATURES:
+    for feature, unit in TARGETS:
         cells = " | ".join(f"{r[feature]['rmse']:.4f} | {r[feature]['r2']:.2f} | {r[feature]['train_r2']:.2f}"
                            for r in results)  # fmt: skip
         lines.append(f"| {feature} | {unit} | {results[0][feature]['std']:.4f} | {cells} |")
