@@ -214,24 +214,26 @@ def table(results: list[dict[str, Any]]) -> str:
     """One row per (demos, expert target, noise, variant): success per seed and mean, the open-loop error,
     the recording."""
     rows = [
-        "| demos | expert target | execution noise sigma | BC variant | seeds | "
+        "| demos | expert target | execution noise sigma | BC variant | BC updates | seeds | "
         "held-out success per seed (mean ± std) | scenes | expert success while recording | mean demo length | "
         "clone RMS error dx/dy/dz/dyaw (expert states) | "
         "grip sign agrees | closes at the expert's close | CPU-s per run (train + eval) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    groups: dict[tuple[int, str, float, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[int, str, float, str, int], list[dict[str, Any]]] = {}
     for result in results:
-        key = (result["demos"], result.get("expert_target", "clearance"), result["sigma"], result["variant"])
+        key = (result["demos"], result.get("expert_target", "clearance"), result["sigma"], result["variant"],
+               result["offline_steps"])  # fmt: skip
         groups.setdefault(key, []).append(result)
-    for (demos, target, sigma, variant), runs in sorted(groups.items()):
+    for (demos, target, sigma, variant, updates), runs in sorted(groups.items()):
         runs.sort(key=lambda r: r["seed"])
         success = [r["final_eval"]["success"] for r in runs]
         rms = np.mean([[r["open_loop"]["rms_error"][n] for n in DIM_NAMES[:4]] for r in runs], axis=0)
         rate = runs[0]["recording"].get("expert_success_rate", "shipped")
         cpu = np.mean([r["train_cpu_s"] + r["eval_cpu_s"] for r in runs])
         rows.append(
-            f"| {demos} | {target} | {sigma:g} | {variant} | {len(runs)} | {', '.join(f'{s:.3f}' for s in success)} "
+            f"| {demos} | {target} | {sigma:g} | {variant} | {updates:,} | {len(runs)} | "
+            f"{', '.join(f'{s:.3f}' for s in success)} "
             f"({np.mean(success):.3f} ± {np.std(success):.3f}) | {runs[0]['final_eval']['scenes']} | {rate} | "
             f"{runs[0]['mean_demo_length']:.1f} | {' / '.join(f'{x:.3f}' for x in rms)} | "
             f"{np.mean([r['open_loop']['grip_sign_agrees'] for r in runs]):.3f} | "
@@ -250,15 +252,22 @@ def main(argv: list[str] | None = None) -> None:
         for variant in args.variants:
             for sigma in args.noises:
                 demos = "" if args.demos == Args.demos else f"__demos{args.demos}"  # the first runs' names
-                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}{demos}{target_suffix(args)}.json"
+                steps = "" if args.offline_steps is None else f"__updates{args.offline_steps}"
+                path = runs / f"sigma{sigma:g}__{variant}__seed{seed}{demos}{steps}{target_suffix(args)}.json"
                 if path.is_file():
                     continue
                 result = run_one(sigma, variant, seed, args, observation, errors_of)
                 write_json(path, result)
-                success, train, evaluation = (result["final_eval"]["success"], result["train_cpu_s"],
-                                              result["eval_cpu_s"])
-                print(f"sigma {sigma:g} {variant} seed {seed}: success {success:.3f} "
-                      f"(train {train} CPU-s, eval {evaluation} CPU-s)", flush=True)
+                success, train, evaluation = (
+                    result["final_eval"]["success"],
+                    result["train_cpu_s"],
+                    result["eval_cpu_s"],
+                )
+                print(
+                    f"sigma {sigma:g} {variant} seed {seed}: success {success:.3f} "
+                    f"(train {train} CPU-s, eval {evaluation} CPU-s)",
+                    flush=True,
+                )
     results = [json.loads(p.read_text()) for p in sorted(runs.glob("*.json"))]
     text = table(results)
     (args.out / "dart_noise.md").write_text(text + "\n")
