@@ -55,7 +55,9 @@ def test_the_dart_probe_records_a_nearest_target_set_and_names_its_runs_apart(tm
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
-    run = json.loads((out / "runs" / "sigma0__mse__seed0__demos3_nearest.json").read_text())
+    # a run with --offline-steps is named apart from the entry's (the first runs' names have neither)
+    run = json.loads((out / "runs" / "sigma0__mse__seed0__demos3__updates10_nearest.json").read_text())
     assert run["expert_target"] == "nearest" and run["demos"] == 3 and run["final_eval"]["scenes"] == 2
     assert run["demo_file"].endswith("bingrasp_3_dart0_nearest.npz")  # recorded, not the shipped clearance set
-    assert "| 3 | nearest | 0 | mse | 1 |" in (out / "dart_noise.md").read_text()
+    assert run["offline_steps"] == 10
+    assert "| 3 | nearest | 0 | mse | 10 | 1 |" in (out / "dart_noise.md").read_text()

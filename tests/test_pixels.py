@@ -380,3 +380,20 @@ def test_demos_replay_into_dict_buffers_with_the_frame_and_the_grippers_state() 
         assert tuple(sample.observations["image"].shape) == (4, 3, 32, 32)
         assert tuple(sample.next_observations["proprio"].shape) == (4, 8)
     env.close()
+
+
+@pytest.mark.robot  # the probe module imports the BinGrasp env
+def test_the_pixel_probe_targets_the_object_each_scene_lifts() -> None:
+    """``grasped_targets``: per frame, the offset from the grip to its scene's lifted object, and that object's x, y."""
+    from dgql_sb3.experiments.probes.pixel_features import GRASPED_FEATURES, grasped_targets
+
+    features = np.zeros((3, 8), dtype=np.float32)
+    features[:, :3] = [[0.0, 0.0, 1.0], [0.1, 0.2, 1.1], [0.5, 0.5, 0.9]]  # grip positions
+    objects = np.array([[[1, 1, 0.8], [2, 2, 0.8]], [[1, 1, 0.8], [2, 2, 0.8]], [[3, 3, 0.8], [4, 4, 0.85]]])
+    scene = np.array([0, 0, 1])
+    grasped = np.array([1, 0])  # scene 0 lifts object 1, scene 1 object 0
+    targets = grasped_targets(features, objects.astype(np.float32), grasped, scene)
+    assert targets.shape == (3, len(GRASPED_FEATURES))
+    np.testing.assert_allclose(targets[0], [2.0, 2.0, -0.2, 2.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(targets[1], [1.9, 1.8, -0.3, 2.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(targets[2], [2.5, 2.5, -0.1, 3.0, 3.0], atol=1e-6)

@@ -173,11 +173,11 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cache = args.out / f"pixel_features_frames_v2_{args.scenes}x{args.rollouts}{_size_tag(args)}.npz"
     if cache.exists():
         with np.load(cache) as data:
-            targets = np.concatenate(
+            cached = np.concatenate(
                 [data["features"], grasped_targets(data["features"], data["objects"], data["grasped"], data["scene"])],
                 axis=1,
             )
-            return data["frames"], targets, data["scene"]
+            return data["frames"], cached, data["scene"]
     demos = load_demos(dgql_envs.shipped_demos(args.demo_set)).demos
     if len(demos) < args.scenes:
         raise SystemExit(f"{args.demo_set} has {len(demos)} demos; --scenes {args.scenes} needs a larger set")
