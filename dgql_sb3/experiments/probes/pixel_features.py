@@ -167,17 +167,19 @@ def grasped_targets(features: np.ndarray, objects: np.ndarray, grasped: np.ndarr
     return np.concatenate([target - features[:, :3], target[:, :2]], axis=1).astype(np.float32)
 
 
+def _all_targets(raw: Any) -> np.ndarray:
+    """The targets of a collection (``raw``: the cache's arrays): :data:`FEATURES` then :data:`GRASPED_FEATURES`."""
+    grasped = grasped_targets(raw["features"], raw["objects"], raw["grasped"], raw["scene"])
+    return np.concatenate([raw["features"], grasped], axis=1)
+
+
 def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frames ``(N, S, S, 3) uint8``, their targets ``(N, F)`` (:data:`FEATURES` then :data:`GRASPED_FEATURES`)
     and scene index ``(N,)``, cached."""
     cache = args.out / f"pixel_features_frames_v2_{args.scenes}x{args.rollouts}{_size_tag(args)}.npz"
     if cache.exists():
         with np.load(cache) as data:
-            cached = np.concatenate(
-                [data["features"], grasped_targets(data["features"], data["objects"], data["grasped"], data["scene"])],
-                axis=1,
-            )
-            return data["frames"], cached, data["scene"]
+            return data["frames"], _all_targets(data), data["scene"]
     demos = load_demos(dgql_envs.shipped_demos(args.demo_set)).demos
     if len(demos) < args.scenes:
         raise SystemExit(f"{args.demo_set} has {len(demos)} demos; --scenes {args.scenes} needs a larger set")
@@ -214,15 +216,13 @@ def collect(args: Args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             if sigma == 0:  # the exact replay ends holding the demo's object: the highest one
                 grasped[index] = int(np.argmax(env.task.object_positions()[:, 2]))
     env.close()
-    stacked = np.stack(targets).astype(np.float32)
-    raw = {"frames": np.stack(frames), "features": stacked, "scene": np.array(scene),
+    raw = {"frames": np.stack(frames), "features": np.stack(targets).astype(np.float32), "scene": np.array(scene),
            "objects": np.stack(objects).astype(np.float32), "grasped": grasped}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=args.out, suffix=".npz", delete=False) as handle:
         np.savez_compressed(handle, **raw)  # type: ignore[arg-type]
     os.replace(handle.name, cache)
-    extra = grasped_targets(raw["features"], raw["objects"], grasped, raw["scene"])
-    return raw["frames"], np.concatenate([stacked, extra], axis=1), raw["scene"]
+    return raw["frames"], _all_targets(raw), raw["scene"]
 
 
 def regress(name: str, frames: np.ndarray, targets: np.ndarray, train: np.ndarray, args: Args) -> dict[str, Any]:
