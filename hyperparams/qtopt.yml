@@ -117,3 +117,24 @@ DGQL/BinGraspStateReplay-v0:
         # At stage 0 (the true start) the evaluations only log: every 5000 policy steps, not 500.
         # At 500, ~37% of a 400k-env-step budget after the curriculum went to them (docs/grasping/README.md).
         final_stage_eval_freq: 5000
+
+# The BC guide's curriculum (JSRL, paper A.2; the grasping suite's "guide", on the state and the image
+# task alike): QT-Opt on DGQL/Guided-v0, whose inner env, guide and observation the suite passes, with
+# DGQL's curriculum (K = 25, checks every 500 policy steps, 5000 at the true start) under JSRL's
+# *relative* gate: a stage passes once its success reaches 0.8 x the best check so far. With the
+# absolute gate (0.8, DGQL's) the guide stalled at 200 nearest-object demos (stage 22, 0.00) where
+# the relative gate reached stage 0 (docs/results/figure5_guide.md). The learner is qtopt.yml's
+# plain entry of the task (this entry's own learner keys are the state task's, for the zoo).
+DGQL/Guided-v0:
+  <<: *bingrasp-state
+  n_envs: 1
+  env_kwargs:
+    object_centric: true
+    num_stages: 25
+  callback:
+    - dgql_sb3.callbacks.CurriculumCallback:
+        gate: relative
+        threshold: 0.8
+        eval_freq: 500
+        n_eval_episodes: 10
+        final_stage_eval_freq: 5000

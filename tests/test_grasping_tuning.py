@@ -134,23 +134,27 @@ def test_the_guide_of_a_normalized_clone_runs_with_the_clones_statistics(tmp_pat
     assert not list((folder / "jobs" / ".guides").iterdir())  # the guide and its statistics lived for the job only
 
 
-def test_a_guide_variant_can_give_its_curriculum_jsrls_relative_gate(tmp_path: Path) -> None:
-    """``curriculum.gate=relative``: the guide's curriculum (DGQL's Replay-id entry) runs with JSRL's gate."""
-    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "gate-relative",
-                          "--set", "curriculum.gate=relative", "--scenes", "2"])  # fmt: skip
-    folder = tmp_path / "guide" / "gate-relative"
+def test_the_guides_curriculum_has_jsrls_relative_gate_and_a_variant_changes_only_it(tmp_path: Path) -> None:
+    """The guide's curriculum is ``qtopt.yml``'s ``DGQL/Guided-v0`` entry (JSRL's relative gate, shipped);
+    ``curriculum.threshold=0.5`` changes that entry only, and the job runs with it."""
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "beta-half",
+                          "--set", "curriculum.threshold=0.5", "--scenes", "2"])  # fmt: skip
+    folder = tmp_path / "guide" / "beta-half"
     written = yaml.safe_load((folder / "hyperparams" / "qtopt.yml").read_text())
-    ((name, kwargs),) = written[QUICK.replay_id]["callback"][0].items()
+    ((name, kwargs),) = written[grasping.GUIDED_ID]["callback"][0].items()
     assert name == "dgql_sb3.callbacks.CurriculumCallback" and kwargs["gate"] == "relative"
+    assert kwargs["threshold"] == 0.5
     shipped = yaml.safe_load((grasping.HYPERPARAMS_DIR / "qtopt.yml").read_text())
-    assert written[QUICK.plain_id] == shipped[QUICK.plain_id]  # only the curriculum's entry changed
+    for env_id in (QUICK.plain_id, QUICK.replay_id):  # only the curriculum's entry changed (not DGQL's)
+        assert written[env_id] == shipped[env_id]
     assert yaml.safe_load((folder / "hyperparams" / "bc.yml").read_text()) == yaml.safe_load(
         (grasping.HYPERPARAMS_DIR / "bc.yml").read_text())  # fmt: skip
     result = grasping.load_job_result(folder / "jobs" / "guide__demos100__seed0.json", QUICK)
     (row,) = [line for line in (tmp_path / "tuning.md").read_text().splitlines() if line.startswith("| guide |")]
     assert grasping_tuning.curriculum_summary(result["stage_curve"]) in row  # the report shows where it got to
-    recorded = result["hyperparams"][f"qtopt.yml {QUICK.replay_id}"]["callback"][0]
-    assert recorded["dgql_sb3.callbacks.CurriculumCallback"]["gate"] == "relative"
+    recorded = result["hyperparams"][f"qtopt.yml {grasping.GUIDED_ID}"]["callback"][0]
+    assert recorded[name]["gate"] == "relative" and recorded[name]["threshold"] == 0.5  # what the job ran with
+    assert f"qtopt.yml {QUICK.replay_id}" not in result["hyperparams"]  # DGQL's entry is not the guide's
     # The stage moved back exactly where the relative gate says (beta x the best success so far, success > 0).
     threshold = kwargs["threshold"]
     checks = result["stage_curve"]
@@ -176,6 +180,7 @@ def test_a_guide_variant_can_change_its_learner_apart_from_its_clone(tmp_path: P
     written = {name: yaml.safe_load((folder / name).read_text()) for name in ("qtopt.yml", "bc.yml")}
     assert written["qtopt.yml"][QUICK.plain_id] == {**shipped["qtopt.yml"][QUICK.plain_id], "gamma": 0.95}
     assert written["qtopt.yml"][QUICK.replay_id] == shipped["qtopt.yml"][QUICK.replay_id]
+    assert written["qtopt.yml"][grasping.GUIDED_ID] == shipped["qtopt.yml"][grasping.GUIDED_ID]
     assert written["bc.yml"][QUICK.plain_id] == {**shipped["bc.yml"][QUICK.plain_id], "learning_rate": 0.002}
     read = grasping.job_hyperparams(grasping.Job("guide", "demos100", 0), QUICK, folder)
     assert read[f"qtopt.yml {QUICK.plain_id}"]["gamma"] == 0.95  # what the guide's job records and learns with

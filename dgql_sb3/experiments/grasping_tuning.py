@@ -16,16 +16,17 @@ Files under ``--out`` (default ``docs/grasping/tuning``):
 * ``tuning.md``: every variant of every method, its validation success (mean ± std over seeds).
 
 Like the suite, a rerun skips finished jobs; a variant name stands for one set of ``--set`` items
-(rerunning it with others is refused). ``--set`` takes ``KEY=VALUE`` and ``env_kwargs.KEY=VALUE``
-items, values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs="dict(net_arch=[64])"``),
-and, for the methods with a curriculum, ``curriculum.KEY=VALUE`` for its ``CurriculumCallback``
-(``dgql`` and ``sac``: in their own entry; ``guide``: in DGQL's Replay-id entry, which its curriculum
-reads): ``--method guide --variant gate-relative --set curriculum.gate=relative`` runs the guide with
-JSRL's relative gate. ``--observation KEY=VALUE`` items change the observation of *every* method (an
-env kwarg in each entry the suite reads; a variant's ``--set`` may not), e.g. ``--preset pixels
---method dgql --variant proprio --observation proprioception=true --set policy=MultiInputPolicy``. The
-guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose entry is ``qtopt.yml``'s
-plain one): ``--method guide --variant learner-gamma0.95 --set learner.gamma=0.95``.
+(rerunning it with others is refused). ``--set`` takes ``KEY=VALUE`` and ``env_kwargs.KEY=VALUE`` items,
+values read as YAML (``normalize="{'norm_obs': True}"``, ``policy_kwargs="dict(net_arch=[64])"``), and,
+for the methods with a curriculum, ``curriculum.KEY=VALUE`` for its ``CurriculumCallback`` (``dgql`` and
+``sac``: in their own entry; ``guide``: in ``qtopt.yml``'s ``DGQL/Guided-v0`` entry, which its curriculum
+reads): ``--method guide --variant gate-absolute --set curriculum.gate=absolute`` runs the guide with
+DGQL's absolute gate (the entry has JSRL's relative one). ``--observation KEY=VALUE`` items change the
+observation of *every* method (an env kwarg in each entry the suite reads; a variant's ``--set`` may not),
+e.g. ``--preset pixels --method dgql --variant proprio --observation proprioception=true --set
+policy=MultiInputPolicy``. The guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose
+entry is ``qtopt.yml``'s plain one): ``--method guide --variant learner-gamma0.95 --set
+learner.gamma=0.95``.
 """
 
 from __future__ import annotations
@@ -48,8 +49,8 @@ from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, apply_overrides
 #: Validation scenes start here: past the held-out scenes (from 1,000,000) and every demo's scene.
 VALIDATION_SEED_START = 2_000_000
 #: The YAML entry whose ``CurriculumCallback`` a method's curriculum runs with (``curriculum.KEY=VALUE``
-#: items): the guide's curriculum is DGQL's (its Replay-id entry), its own entry is its clone's.
-CURRICULUM_ENTRIES = {"dgql": ("qtopt", "replay"), "sac": ("sac_dgql", "replay"), "guide": ("qtopt", "replay")}
+#: items): the guide's curriculum is ``qtopt.yml``'s ``DGQL/Guided-v0`` entry, its own entry is its clone's.
+CURRICULUM_ENTRIES = {"dgql": ("qtopt", "replay"), "sac": ("sac_dgql", "replay"), "guide": ("qtopt", "guided")}
 #: The YAML entry of a method's RL learner where it is not the method's own entry (``learner.KEY=VALUE``
 #: items): the guide's own entry is its clone's (``bc.yml``), its learner is QT-Opt's plain entry.
 LEARNER_ENTRIES = {"guide": ("qtopt", "plain")}
@@ -162,13 +163,13 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
             targets.setdefault(target, []).append(item)
         entries_read = sorted({entry for entries in grasping.METHOD_ENTRIES.values() for entry in entries})
         for algo, which in entries_read if observation else ():
-            path, env_id = tmp / f"{algo}.yml", preset.plain_id if which == "plain" else preset.replay_id
+            path, env_id = tmp / f"{algo}.yml", grasping.entry_id(preset, which)
             entries = yaml.safe_load(path.read_text()) if path.is_file() else {}
             if env_id in entries:
                 entries[env_id] = apply_overrides(entries[env_id], [f"env_kwargs.{item}" for item in observation])
                 path.write_text(yaml.safe_dump(entries, sort_keys=False))
         for (algo, which), changes in targets.items():
-            env_id = preset.plain_id if which == "plain" else preset.replay_id
+            env_id = grasping.entry_id(preset, which)
             path = tmp / f"{algo}.yml"
             entries = yaml.safe_load(path.read_text())
             if env_id not in entries:

@@ -67,6 +67,7 @@ from dgql_sb3.experiments.grasping.presets import (
     CONDITIONS,
     DEMO_FILES,
     FIGURE5_METHODS,
+    GUIDED_ID,
     HELD_OUT_SEED_START,
     HYPERPARAMS_DIR,
     METHOD_ENTRIES,
@@ -78,6 +79,7 @@ from dgql_sb3.experiments.grasping.presets import (
     Preset,
     demo_path,
     demo_seeds,
+    entry_id,
     full_demo_path,
     held_out_seeds,
     hyperparams,
@@ -100,12 +102,13 @@ from dgql_sb3.experiments.grasping.report import (
 from dgql_sb3.experiments.grasping.runners import exit_when_orphaned, run_local, run_ray
 
 __all__ = [
-    "CHECKPOINT_EVERY", "CONDITIONS", "DEMO_FILES", "FIGURE5_METHODS", "HELD_OUT_SEED_START", "HYPERPARAMS_DIR",
-    "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "NEAREST_CONDITIONS", "PRESETS", "RESULT_VERSION",
-    "RESUME_SEED_STRIDE", "RUN_KEYS", "SUITE", "Args", "Job", "JobCheckpoint", "JobRecorder", "Preset",
-    "add_checkpoint_argument", "add_seed_arguments", "check_finished_job", "checked_seed_list", "checkpoint_folder",
-    "cost_estimate", "demo_path", "demo_seeds", "exit_when_orphaned", "full_demo_path", "held_out_seeds",
-    "hyperparams", "is_shipped", "job_hyperparams", "load_job_result", "main", "make_bc", "observation_kwargs",
-    "parse_args", "plot", "portable_folder", "preset_record", "record_missing_demo_set", "run_job", "run_local",
-    "run_ray", "skip_finished_job", "steps_to_success", "suite_jobs", "write_report",
+    "CHECKPOINT_EVERY", "CONDITIONS", "DEMO_FILES", "FIGURE5_METHODS", "GUIDED_ID", "HELD_OUT_SEED_START",
+    "HYPERPARAMS_DIR", "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "NEAREST_CONDITIONS", "PRESETS",
+    "RESULT_VERSION", "RESUME_SEED_STRIDE", "RUN_KEYS", "SUITE", "Args", "Job", "JobCheckpoint", "JobRecorder",
+    "Preset", "add_checkpoint_argument", "add_seed_arguments", "check_finished_job", "checked_seed_list",
+    "checkpoint_folder", "cost_estimate", "demo_path", "demo_seeds", "entry_id", "exit_when_orphaned",
+    "full_demo_path", "held_out_seeds", "hyperparams", "is_shipped", "job_hyperparams", "load_job_result", "main",
+    "make_bc", "observation_kwargs", "parse_args", "plot", "portable_folder", "preset_record",
+    "record_missing_demo_set", "run_job", "run_local", "run_ray", "skip_finished_job", "steps_to_success",
+    "suite_jobs", "write_report",
 ]  # fmt: skip

@@ -31,6 +31,7 @@ from dgql_sb3.evaluation import FINAL_EVAL_SEED_START, final_evaluation, true_st
 from dgql_sb3.experiments.bingrasp_run import build_callbacks, write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import CHECKPOINT_EVERY, RESUME_SEED_STRIDE, JobCheckpoint
 from dgql_sb3.experiments.grasping.presets import (
+    GUIDED_ID,
     Job,
     Preset,
     demo_path,
@@ -223,16 +224,16 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
             guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
             if bc_statistics is not None:  # the guide sees what the clone learnt from
                 bc_statistics.save(str(guide_statistics))
-            dgql_entry = hyperparams(preset, "qtopt", preset.replay_id, folder)
-            entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": dgql_entry["callback"]}
+            guided_entry = hyperparams(preset, "qtopt", GUIDED_ID, folder)  # the curriculum; the learner: plain
+            entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": guided_entry["callback"]}
             lengths = [len(d.actions) for d in dgql_envs.load_demos(demos).demos]
             horizon = math.ceil(float(np.mean(lengths)))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
                                           "guide_horizon": horizon, **observation}  # fmt: skip
             if bc_statistics is not None:
                 env_kwargs["guide_normalization"] = str(guide_statistics)
-            if "num_stages" in dgql_entry.get("env_kwargs", {}):
-                env_kwargs["num_stages"] = dgql_entry["env_kwargs"]["num_stages"]
+            if "num_stages" in guided_entry.get("env_kwargs", {}):
+                env_kwargs["num_stages"] = guided_entry["env_kwargs"]["num_stages"]
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
         elif job.method in ("dgql", "sac"):
             entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id, folder)

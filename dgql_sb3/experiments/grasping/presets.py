@@ -206,14 +206,27 @@ def hyperparams(preset: Preset, algo: str, env_id: str, folder: Path = HYPERPARA
     return entry
 
 
-#: The YAML entries (algorithm file, which id: plain or replay) a method's jobs read.
+#: The id of the BC guide's curriculum entry (``qtopt.yml``), the same for every preset: the suite takes
+#: its curriculum (callback, ``num_stages``) and the task's plain entry for the learner.
+GUIDED_ID = "DGQL/Guided-v0"
+
+
+def entry_id(preset: Preset, which: str) -> str:
+    """The env id of a :data:`METHOD_ENTRIES` entry: the preset's ``plain`` or ``replay`` id, or ``guided``'s."""
+    ids = {"plain": preset.plain_id, "replay": preset.replay_id, "guided": GUIDED_ID}
+    if which not in ids:
+        raise ValueError(f"which entry: one of {sorted(ids)}, got {which!r}")
+    return ids[which]
+
+
+#: The YAML entries (algorithm file, which id: plain, replay or guided) a method's jobs read.
 METHOD_ENTRIES: dict[str, tuple[tuple[str, str], ...]] = {
     "dgql": (("qtopt", "replay"),),
     "qtopt": (("qtopt", "plain"),),
     "bc": (("bc", "plain"),),
     "cql": (("cql_qtopt", "plain"),),
     "awac": (("awac", "plain"),),
-    "guide": (("bc", "plain"), ("qtopt", "plain"), ("qtopt", "replay")),
+    "guide": (("bc", "plain"), ("qtopt", "plain"), ("qtopt", "guided")),
     "sac": (("sac_dgql", "replay"),),
 }
 
@@ -225,7 +238,7 @@ def job_hyperparams(job: Job, preset: Preset, folder: Path = HYPERPARAMS_DIR) ->
     """
     entries = {}
     for algo, which in METHOD_ENTRIES[job.method]:
-        env_id = preset.plain_id if which == "plain" else preset.replay_id
+        env_id = entry_id(preset, which)
         entries[f"{algo}.yml {env_id}"] = hyperparams(preset, algo, env_id, folder)
     return json.loads(json.dumps(entries, default=str))  # type: ignore[no-any-return]
 
@@ -241,7 +254,9 @@ def observation_kwargs(preset: Preset, folder: Path = HYPERPARAMS_DIR) -> dict[s
     """
     reference = dict(hyperparams(preset, "qtopt", preset.plain_id, folder).get("env_kwargs", {}))
     for algo, which in sorted({entry for entries in METHOD_ENTRIES.values() for entry in entries}):
-        env_id = preset.plain_id if which == "plain" else preset.replay_id
+        if which == "guided":  # only its curriculum is read: the guide's env sees what the plain entry says
+            continue
+        env_id = entry_id(preset, which)
         kwargs = hyperparams(preset, algo, env_id, folder).get("env_kwargs", {})
         seen = {key: value for key, value in kwargs.items() if key not in CURRICULUM_KWARGS}
         if seen != reference:
