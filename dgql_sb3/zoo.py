@@ -6,6 +6,10 @@
 YAML shipped with dgql (``hyperparams/<algo>.yml``, inside the installed package) is used where
 there is one (the dgql algorithms and ``dqn``); rl_zoo3 would look inside its own package.
 
+``train --env-kwargs KEY:VALUE ...`` adds to the YAML entry's ``env_kwargs`` (the command line wins
+key by key) where rl_zoo3 would replace them: ``--env DGQL/BinGraspStateReplay-v0 --env-kwargs
+demos:"'mine.npz'"`` keeps the entry's ``object_centric``, ``num_stages`` and replay settings.
+
 ``enjoy`` and ``record-video`` (rl_zoo3's ``record_video``, which cannot make a DGQL id on its own)
 run a curriculum env at stage 0, the task's true start, unless ``--env-kwargs curriculum_stage:N``
 asks for another stage: a model trained with DGQL is watched on the task as it is, not next to the
@@ -86,6 +90,43 @@ def _with_default_config(args: list[str]) -> list[str]:
     algo = _watch_parser().parse_known_args(args)[0].algo
     config = shipped_hyperparams(algo) if algo else None
     return args if config is None else [*args, "--conf-file", str(config)]
+
+
+def _config_path(args: list[str]) -> Path | None:
+    """The YAML file ``-conf``/``--conf-file`` names in ``args``, or ``None`` (none given, or a Python module)."""
+    for index, arg in enumerate(args):
+        value = None
+        if arg in ("-conf", "--conf-file") and index + 1 < len(args):
+            value = args[index + 1]
+        elif arg.startswith("--conf-file="):
+            value = arg.split("=", 1)[1]
+        if value is not None and value.endswith((".yml", ".yaml")) and Path(value).is_file():
+            return Path(value)
+    return None
+
+
+def _with_entry_env_kwargs(args: list[str]) -> list[str]:
+    """``train`` ``args`` whose ``--env-kwargs`` also carry the YAML entry's env kwargs they do not name.
+
+    rl_zoo3 replaces an entry's ``env_kwargs`` by the command line's when there are any; for the
+    DGQL entries that would silently drop the observation (``object_centric``) and the curriculum's
+    settings, so the entry's kwargs go first and the command line's override them key by key.
+    """
+    known = _watch_parser().parse_known_args(args)[0]
+    config = _config_path(args)
+    if known.env_kwargs is None or known.env is None or config is None or "--env-kwargs" not in args:
+        return args
+    import yaml
+
+    entry = (yaml.safe_load(config.read_text()) or {}).get(known.env) or {}
+    given = _env_kwargs_values(known.env_kwargs)
+    extra = [f"{key}:{value!r}" for key, value in dict(entry.get("env_kwargs") or {}).items() if key not in given]
+    if not extra:
+        return args
+    print(f"dgql: train keeps {config.name}'s env_kwargs for {known.env} that --env-kwargs does not name: "
+          f"{', '.join(extra)}")  # fmt: skip
+    at = args.index("--env-kwargs") + 1
+    return [*args[:at], *extra, *args[at:]]
 
 
 def _watch_parser() -> argparse.ArgumentParser:
@@ -184,7 +225,8 @@ def _usage() -> str:
         "rl_zoo3 train / enjoy / record_video with the dgql algorithms and DGQL ids registered.\n"
         f"dgql algorithms: {', '.join(ALGORITHMS)}. Without -conf, train uses the YAML shipped with dgql.\n"
         "enjoy and record-video run curriculum envs at stage 0 (the true start) unless\n"
-        "--env-kwargs curriculum_stage:N is given. `dgql-zoo COMMAND --help` lists rl_zoo3's arguments."
+        "--env-kwargs curriculum_stage:N is given. train's --env-kwargs add to the YAML entry's env_kwargs\n"
+        "(rl_zoo3 would replace them). `dgql-zoo COMMAND --help` lists rl_zoo3's arguments."
     )
 
 
@@ -201,7 +243,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     register_algorithms()
     if command == "train":
-        rest = _with_default_config(rest)
+        rest = _with_entry_env_kwargs(_with_default_config(rest))
     elif "-h" not in rest and "--help" not in rest:
         rest = _at_true_start(command, rest)
     sys.argv = [f"dgql-zoo {command}", *rest]

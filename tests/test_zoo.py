@@ -180,3 +180,44 @@ def test_help_names_the_commands_and_the_true_start(capsys: pytest.CaptureFixtur
     zoo.main(["--help"])
     out = capsys.readouterr().out
     assert "train,enjoy,record-video" in out and "true start" in out
+
+
+@pytest.mark.robot
+def test_the_guided_entry_trains_qtopt_behind_a_bc_guide_in_the_zoo(tmp_path: Path) -> None:
+    """``qtopt.yml``'s ``DGQL/Guided-v0`` (the guide's curriculum, relative gate) runs as a user would run it."""
+    import gymnasium as gym
+    import yaml
+
+    from dgql_sb3 import BC
+
+    observation = {"object_centric": True}  # what the entry's env_kwargs give the inner env
+    clone = BC("MlpPolicy", gym.make("DGQL/BinGraspState-v0", **observation), seed=0, device="cpu",
+               demos=str(REPO / "demos" / "bingrasp_100_nearest.npz"), demo_env_id="DGQL/BinGraspState-v0",
+               demo_env_kwargs=observation, labels="executed")  # fmt: skip
+    clone.pretrain(10)
+    clone.save(tmp_path / "guide.zip")
+    result = _train(
+        tmp_path, "--algo", "qtopt", "--env", "DGQL/Guided-v0", "-n", "200", "--env-kwargs",
+        "env_id:'DGQL/BinGraspState-v0'", f"guide:'{tmp_path / 'guide.zip'}'", "guide_horizon:20",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    (saved,) = tmp_path.glob("qtopt/DGQL-Guided-v0_1/DGQL-Guided-v0.zip")
+    assert zoo.ALGORITHMS["qtopt"].load(saved).num_timesteps == 200
+    # The entry's env kwargs (the observation the guide learnt on, K) stay beside the command line's.
+    assert "keeps qtopt.yml's env_kwargs for DGQL/Guided-v0" in result.stdout
+    saved_args = yaml.load((saved.parent / "DGQL-Guided-v0" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert saved_args["env_kwargs"] == {"object_centric": True, "num_stages": 25, "env_id": "DGQL/BinGraspState-v0",
+                                        "guide": str(tmp_path / "guide.zip"), "guide_horizon": 20}  # fmt: skip
+
+
+def test_train_env_kwargs_add_to_the_entrys_and_override_them_key_by_key(tmp_path: Path) -> None:
+    config = tmp_path / "q.yml"
+    config.write_text("E-v0:\n  policy: MlpPolicy\n  env_kwargs:\n    object_centric: true\n    num_stages: 25\n")
+    args = ["--algo", "qtopt", "--env", "E-v0", "--env-kwargs", "num_stages:5", "-conf", str(config)]
+    merged = zoo._with_entry_env_kwargs(args)
+    at = merged.index("--env-kwargs") + 1
+    assert zoo._env_kwargs_values(merged[at : merged.index("-conf")]) == {"object_centric": True, "num_stages": 5}
+    # Nothing to add: no --env-kwargs (rl_zoo3 then uses the entry's own), or another entry.
+    assert zoo._with_entry_env_kwargs(args[:4] + args[6:]) == args[:4] + args[6:]
+    other = ["--algo", "qtopt", "--env", "F-v0", "--env-kwargs", "a:1", "-conf", str(config)]
+    assert zoo._with_entry_env_kwargs(other) == other
