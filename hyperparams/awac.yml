@@ -34,19 +34,23 @@ Pendulum-v1:
   tau: 0.01
   policy_kwargs: "dict(net_arch=[64, 64])"
 
-# From the 64 px camera: CnnPolicy is QT-Opt's PixelEncoder (dgql_sb3/qtopt/encoders.py), as for every
-# method of the pixel comparison. Not tuned and not run at scale yet (docs/results/pixels.md).
+# From the 64 px camera: the tuned state entry below (awac_lambda 0.1, gamma 0.97, [64, 64] heads, a
+# 200,000 buffer) with the pixel pieces of qtopt.yml's image entry: CnnPolicy is QT-Opt's PixelEncoder
+# (dgql_sb3/qtopt/encoders.py), DrQ's random shifts (pad 4) on s and s', batch 32. Not tuned on pixels
+# (docs/results/pixels.md). Its buffer keeps two frames a transition (~4.9 GB at 200,000).
 DGQL/BinGrasp-v0:
-  n_timesteps: 200000
+  n_timesteps: 400000
   policy: CnnPolicy
   demos: demos/bingrasp_100.npz
   offline_steps: 5000
+  awac_lambda: 0.1
   demo_ratio: 0.5  # half of each batch from the demos (a DemoMixReplayBuffer, as RLPD)
   learning_rate: 0.0003
-  buffer_size: 50000
-  batch_size: 64
-  gamma: 0.9
-  policy_kwargs: "dict(net_arch=[256])"
+  buffer_size: 200000
+  batch_size: 32
+  gamma: 0.97
+  augmentation_pad: 4
+  policy_kwargs: "dict(net_arch=[64, 64])"
 
 # The network and batch of QT-Opt's (and DGQL's) BinGraspState entry, so the grasping comparison
 # (dgql_sb3/experiments/grasping/) compares methods, not model sizes: [256, 256] with batch 256

@@ -20,8 +20,8 @@ DGQL/MazeGrid-v0:
   <<: *grid
   demos: demos/mazegrid.npz
 
-# From the 64 px camera: CnnPolicy is QT-Opt's PixelEncoder (dgql_sb3/qtopt/encoders.py), as for every
-# method of the pixel comparison. Not tuned and not run at scale yet (docs/results/pixels.md).
+# From the 64 px camera: CnnPolicy is QT-Opt's PixelEncoder (dgql_sb3/qtopt/encoders.py) with DrQ's random
+# shifts (pad 4), as for every method of the pixel comparison. Not tuned (docs/results/pixels.md).
 DGQL/BinGrasp-v0:
   n_timesteps: 5000
   policy: CnnPolicy
@@ -29,6 +29,7 @@ DGQL/BinGrasp-v0:
   learning_rate: 0.0003
   batch_size: 64
   gradient_steps: 4
+  augmentation_pad: 4
   policy_kwargs: "dict(net_arch=[256])"
 
 # Tuned on validation scenes (python -m dgql_sb3.experiments.grasping_tuning, 10 variants x 3 seeds,

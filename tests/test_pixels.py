@@ -397,3 +397,46 @@ def test_the_pixel_probe_targets_the_object_each_scene_lifts() -> None:
     np.testing.assert_allclose(targets[0], [2.0, 2.0, -0.2, 2.0, 2.0], atol=1e-6)
     np.testing.assert_allclose(targets[1], [1.9, 1.8, -0.3, 2.0, 2.0], atol=1e-6)
     np.testing.assert_allclose(targets[2], [2.5, 2.5, -0.1, 3.0, 3.0], atol=1e-6)
+
+
+@pytest.mark.robot
+@pytest.mark.parametrize("algo", ["awac", "bc"])
+def test_awac_and_bc_shift_the_frames_they_learn_from_and_refuse_bad_pads(algo: str) -> None:
+    """One frame everywhere in the buffer: with a pad, the encoders see it shifted; without, as stored."""
+    from stable_baselines3.common.logger import configure
+
+    from dgql_sb3 import AWAC, BC
+    from dgql_sb3.qtopt.encoders import PixelEncoder
+
+    env = gym.make(IMAGE_ID, image_size=32)
+    cls = AWAC if algo == "awac" else BC
+    extra = {"buffer_size": 50} if algo == "awac" else {}
+    seen: dict[int, list[th.Tensor]] = {}
+    for pad in (0, 3):
+        model = cls("CnnPolicy", env, seed=0, augmentation_pad=pad, policy_kwargs=dict(TINY), device="cpu",
+                    **extra)  # type: ignore[arg-type]  # fmt: skip
+        model.set_logger(configure(None, []))
+        shape = model.observation_space.shape
+        frame = (np.arange(np.prod(shape)) % 251).astype(np.uint8).reshape(shape)  # no two pixels alike nearby
+        model.replay_buffer = ReplayBuffer(20, model.observation_space, model.action_space, device="cpu")
+        for _ in range(10):
+            model.replay_buffer.add(frame[None], frame[None], model.action_space.sample()[None], np.zeros(1),
+                                    np.zeros(1), [{}])  # fmt: skip
+        seen[pad] = []
+        for module in model.policy.modules():
+            if isinstance(module, PixelEncoder):
+                module.register_forward_hook(lambda m, inputs, output, pad=pad: seen[pad].append(inputs[0]))
+        model.train(gradient_steps=1, batch_size=8)
+        assert seen[pad], f"{algo}'s encoders never ran"
+    stored = th.as_tensor(frame, dtype=th.float32) / 255
+
+    def unit(images: th.Tensor) -> th.Tensor:  # the encoder takes raw uint8 frames or floats in [0, 1]
+        return images.float() / 255 if images.dtype == th.uint8 else images
+
+    assert all(th.allclose(unit(images), stored.expand_as(images)) for images in seen[0])
+    shifted = [image for images in seen[3] for image in unit(images)]
+    assert sum(not th.allclose(image, stored) for image in shifted) > len(shifted) // 2  # 1/49 unshifted by chance
+    with pytest.raises(ValueError, match="smaller than the image"):
+        cls("CnnPolicy", env, augmentation_pad=32, policy_kwargs=dict(TINY), **extra)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="the observations have none"):
+        cls("MlpPolicy", gym.make(STATE_ID), augmentation_pad=4, **extra)  # type: ignore[arg-type]

@@ -25,6 +25,7 @@ from dgql_sb3.awac.policies import (
     MultiInputPolicy,
 )
 from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer
+from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
@@ -66,6 +67,9 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
         demo_ratio: fraction of each batch drawn from the demos (a
             :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`); ``None``: demos among the online data.
+        augmentation_pad: image observations only: DrQ's random shifts by up to this many pixels on
+            ``s`` and ``s'`` in every gradient step (offline ones too), as QT-Opt's
+            (:func:`~dgql_sb3.qtopt.encoders.shifted_samples`); 0 (default) turns it off.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ``n_critics``, ...).
@@ -107,6 +111,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
         demo_ratio: float | None = None,
+        augmentation_pad: int = 0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -154,6 +159,10 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         self.awac_lambda = float(awac_lambda)
         self.max_weight = float(max_weight)
         self.n_action_samples = n_action_samples
+        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
+        self.augmentation_pad = augmentation_pad
+        if env is not None:
+            check_augmentation_pad(augmentation_pad, self.observation_space)
         self.offline_done = False
         if _init_setup_model:
             self._setup_model()
@@ -163,6 +172,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         self.actor = self.policy.actor
         self.critic = self.policy.critic
         self.critic_target = self.policy.critic_target
+        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
+        self.augment = RandomShiftsAug(pad) if pad > 0 else None
         self._demos_added = False
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
@@ -196,6 +207,8 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         critic_losses, actor_losses, advantages, weights_mean = [], [], [], []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            if self.augment is not None:
+                data = shifted_samples(self.augment, data, self.observation_space)
             discounts = data.discounts if data.discounts is not None else self.gamma
             with th.no_grad():
                 next_value = self._expected_min_q(
@@ -254,7 +267,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target"]
+        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "augment"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []

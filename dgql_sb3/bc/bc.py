@@ -19,6 +19,7 @@ from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.bc.policies import BCPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
 from dgql_sb3.buffers import DemoLearnerMixin, DemoTransitions, add_transitions, demo_transitions
+from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -75,6 +76,9 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
         labels: ``"expert"``: learn the set's ``expert_actions`` where it has them, else its actions
             (with a warning); ``"executed"``: learn the executed actions.
+        augmentation_pad: image observations only: DrQ's random shifts by up to this many pixels on
+            every sampled frame (:func:`~dgql_sb3.qtopt.encoders.shifted_samples`, as QT-Opt's and
+            AWAC's); 0 (default) turns it off. Acting never shifts.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ...).
@@ -103,6 +107,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         demo_env_id: str | None = None,
         demo_env_kwargs: dict[str, Any] | None = None,
         labels: Labels = "expert",
+        augmentation_pad: int = 0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -134,6 +139,10 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
             raise ValueError(f"labels must be 'expert' or 'executed', got {labels!r}")
         self.demos = demos
         self.labels = labels
+        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
+        self.augmentation_pad = augmentation_pad
+        if env is not None:
+            check_augmentation_pad(augmentation_pad, self.observation_space)
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         if _init_setup_model:
@@ -141,6 +150,8 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
+        self.augment = RandomShiftsAug(pad) if pad > 0 else None
         self._demos_added = False
 
     def _add_demos_once(self) -> None:
@@ -194,6 +205,8 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         losses, accuracies = [], []
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            if self.augment is not None:
+                data = shifted_samples(self.augment, data, self.observation_space)
             loss = self.policy.bc_loss(data.observations, data.actions)
             self.policy.optimizer.zero_grad()
             loss.backward()
@@ -228,7 +241,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "num_demo_transitions"]
+        return [*super()._excluded_save_params(), "num_demo_transitions", "augment"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

@@ -17,6 +17,7 @@ shifts by whole pixels, so it is done by indexing on the stored ``uint8`` frames
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
@@ -25,6 +26,9 @@ from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
+
+#: An SB3 samples tuple (``ReplayBufferSamples``, ``DictReplayBufferSamples``, ...).
+SamplesT = TypeVar("SamplesT", bound=Any)
 
 #: Default conv stack of :class:`PixelEncoder`: (out_channels, kernel, stride) per layer.
 DEFAULT_CONV_LAYERS: tuple[tuple[int, int, int], ...] = ((16, 4, 4), (32, 3, 2), (32, 3, 1))
@@ -289,6 +293,23 @@ class RandomShiftsAug(nn.Module):
         return f"pad={self.pad}"
 
 
+def shifted_samples(augment: RandomShiftsAug, data: SamplesT, observation_space: spaces.Space) -> SamplesT:
+    """Replay samples with the images of their observations and next observations shifted by ``augment``.
+
+    ``data`` is any SB3 samples tuple with ``observations`` and ``next_observations`` (a ``Dict``
+    observation has only its image keys shifted); each image gets its own shift, ``s`` and ``s'``
+    independently (DrQ). QT-Opt, AWAC and BC take it as their ``augmentation_pad``.
+    """
+    keys = image_keys(observation_space)
+
+    def shift(observations: Any) -> Any:
+        if isinstance(observations, dict):
+            return {key: augment(value) if key in keys else value for key, value in observations.items()}
+        return augment(observations)
+
+    return data._replace(observations=shift(data.observations), next_observations=shift(data.next_observations))
+
+
 __all__ = [
     "DEFAULT_CONV_LAYERS",
     "KEYPOINT_CONV_LAYERS",
@@ -298,4 +319,5 @@ __all__ = [
     "check_augmentation_pad",
     "has_image",
     "image_keys",
+    "shifted_samples",
 ]

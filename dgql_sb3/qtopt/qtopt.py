@@ -17,7 +17,7 @@ from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_nam
 from torch.nn import functional as F
 
 from dgql_sb3.pixel_buffer import PixelReplayBuffer
-from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, has_image, image_keys
+from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, has_image, shifted_samples
 from dgql_sb3.qtopt.policies import (
     CnnPolicy,
     ContinuousQNetwork,
@@ -222,19 +222,6 @@ class QTOpt(OffPolicyAlgorithm):
             next_q = self.q_net_target.q_from_parts(parts, best_actions).min(dim=0).values
             return (data.rewards + (1 - data.dones) * discounts * next_q[:, None]).squeeze(-1)
 
-    def augmented(self, data: ReplayBufferSamples) -> ReplayBufferSamples:
-        """``data`` with its observations and next observations shifted by :attr:`augment` (images only)."""
-        assert self.augment is not None
-        augment = self.augment
-
-        def shift(observations: Any) -> Any:
-            if isinstance(observations, dict):
-                keys = image_keys(self.observation_space)
-                return {key: augment(value) if key in keys else value for key, value in observations.items()}
-            return augment(observations)
-
-        return data._replace(observations=shift(data.observations), next_observations=shift(data.next_observations))
-
     def td_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
         """The TD loss of every head, summed over heads: ``current_q`` is ``(n_critics, B)``."""
         target = target_q.expand_as(current_q)
@@ -256,7 +243,7 @@ class QTOpt(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             if self.augment is not None:
-                data = self.augmented(data)
+                data = shifted_samples(self.augment, data, self.observation_space)
             target_q = self.td_target(data)
             # Features once per state; every head reads them.
             features = self.q_net.features(data.observations)
