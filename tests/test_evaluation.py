@@ -120,6 +120,16 @@ def test_saved_models_are_re_evaluated_once_and_resumably(tmp_path):
     assert final_eval.main(["--out", str(tmp_path), "--scenes", "2", "--first-seed", "3000000"]) == []
     # Other scenes are a new evaluation.
     assert [job for job, _ in final_eval.main(["--out", str(tmp_path), "--scenes", "1"])] == [name]
+    # Under another key, beside the final evaluation, which stays as it was.
+    before = json.loads((tmp_path / "jobs" / f"{name}.json").read_text())["final_eval"]
+    validation = ["--out", str(tmp_path), "--scenes", "2", "--first-seed", "2000000", "--key", "validation_eval"]
+    assert [job for job, _ in final_eval.main(validation)] == [name]
+    stored = json.loads((tmp_path / "jobs" / f"{name}.json").read_text())
+    assert stored["final_eval"] == before and stored["validation_eval"]["first_seed"] == 2_000_000
+    assert final_eval.main(validation) == []
+    for bad in (["--key", "final"], ["--key", "validation_eval", "--report"]):
+        with pytest.raises(SystemExit):
+            final_eval.main(["--out", str(tmp_path), *bad])
 
 
 def test_the_command_refuses_a_folder_that_is_not_a_suite(tmp_path):

@@ -9,6 +9,11 @@ of the same scenes are skipped; ``--report`` rebuilds ``grasping.{json,md,png}``
 
 New jobs of :mod:`dgql_sb3.experiments.grasping` end with the same evaluation; this script is for
 the jobs that finished before it existed, and for re-evaluating on more scenes (``--scenes``).
+
+``--key validation_eval --first-seed 2000000`` stores an evaluation on other scenes (here the tuning
+tool's validation scenes) under another key of the job file, leaving its ``final_eval`` as it is: a
+suite job measured on the scenes a tuning variant was, to compare the two without touching the
+held-out scenes.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ class Args:
     first_seed: int = FINAL_EVAL_SEED_START
     jobs: tuple[str, ...] = ()
     report: bool = False
+    key: str = "final_eval"
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -60,10 +66,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--jobs", nargs="+", default=[], metavar="NAME",
                         help="only these jobs (e.g. dgql__demos100__seed0); default: every job file")  # fmt: skip
     parser.add_argument("--report", action="store_true", help="rebuild grasping.{json,md,png} at the end")
+    parser.add_argument("--key", default=defaults.key,
+                        help="the job file's key to store the evaluation under (another than final_eval: "
+                             "e.g. validation_eval with --first-seed 2000000)")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
     args = Args(**{**parsed, "jobs": tuple(parsed["jobs"])})
     if args.scenes < 1:
         parser.error(f"--scenes must be >= 1, got {args.scenes}")
+    if not args.key.endswith("_eval"):
+        parser.error(f"--key must end with _eval (final_eval, validation_eval, ...), got {args.key!r}")
+    if args.report and args.key != "final_eval":
+        parser.error("--report builds the tables from final_eval: it cannot go with another --key")
     if not (args.out / "jobs").is_dir():
         parser.error(f"{args.out / 'jobs'} does not exist: --out must be a suite folder (e.g. docs/grasping)")
     return args
@@ -82,11 +95,11 @@ def observation_of(result: dict[str, Any], where: Path) -> dict[str, Any]:
     return seen[0]
 
 
-def is_done(result: dict[str, Any], scenes: int, first_seed: int) -> bool:
-    """Whether the job already has a final evaluation of exactly these scenes."""
-    if "final_eval" not in result:
+def is_done(result: dict[str, Any], scenes: int, first_seed: int, key: str = "final_eval") -> bool:
+    """Whether the job already has an evaluation of exactly these scenes under ``key``."""
+    if key not in result:
         return False
-    done = FinalEval.from_record(result["final_eval"])
+    done = FinalEval.from_record(result[key])
     return done.scenes == scenes and done.first_seed == first_seed
 
 
@@ -109,8 +122,8 @@ def load_model(models: Path, name: str, method: str) -> tuple[BaseAlgorithm, Any
     return model, normalizer
 
 
-def evaluate_job(path: Path, models: Path, scenes: int, first_seed: int) -> FinalEval:
-    """Evaluate one job's saved model and store the result in its job file."""
+def evaluate_job(path: Path, models: Path, scenes: int, first_seed: int, key: str = "final_eval") -> FinalEval:
+    """Evaluate one job's saved model and store the result in its job file under ``key``."""
     result = json.loads(path.read_text())
     name = path.stem
     model, normalizer = load_model(models, name, result["method"])
@@ -119,7 +132,7 @@ def evaluate_job(path: Path, models: Path, scenes: int, first_seed: int) -> Fina
         evaluation = final_evaluation(model, env, scenes, first_seed, normalizer)
     finally:
         env.close()
-    write_json_atomically(path, {**json.loads(path.read_text()), "final_eval": evaluation.record()})
+    write_json_atomically(path, {**json.loads(path.read_text()), key: evaluation.record()})
     return evaluation
 
 
@@ -137,11 +150,11 @@ def main(argv: list[str] | None = None) -> list[tuple[str, FinalEval]]:
             raise SystemExit(f"no job file for {sorted(missing)} under {args.out / 'jobs'}")
     done: list[tuple[str, FinalEval]] = []
     for path in paths:
-        if is_done(json.loads(path.read_text()), args.scenes, args.first_seed):
+        if is_done(json.loads(path.read_text()), args.scenes, args.first_seed, args.key):
             continue
         start = time.process_time()
         try:
-            evaluation = evaluate_job(path, args.out / "models", args.scenes, args.first_seed)
+            evaluation = evaluate_job(path, args.out / "models", args.scenes, args.first_seed, args.key)
         except FileNotFoundError as error:
             print(f"{path.stem}: skipped: {error}", flush=True)
             continue
