@@ -31,7 +31,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 import dgql_envs  # noqa: F401  (registers the DGQL ids the demos were recorded on)
@@ -39,6 +38,7 @@ from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
 from dgql_envs.replay import finite_number
 from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource, observation_at, reset_to_start
+from dgql_sb3.pixel_buffer import PixelReplayBuffer
 
 
 @dataclass(frozen=True)
@@ -237,13 +237,65 @@ def add_transitions(buffer: ReplayBuffer, transitions: DemoTransitions) -> int:
     return count
 
 
-class DemoMixReplayBuffer(ReplayBuffer):
+class _DemoMix:
+    """The demo part and the mixed sampling of :class:`DemoMixReplayBuffer` and :class:`PixelDemoMixReplayBuffer`."""
+
+    demo_ratio: float
+    demo_buffer: ReplayBuffer | None
+    #: The class of the demo part (a plain SB3 buffer, or a frame-once one for images).
+    demo_part_class: type[ReplayBuffer] = ReplayBuffer
+
+    def _init_demo_mix(self, demo_ratio: float) -> None:
+        self.demo_ratio = float(demo_ratio)
+        self.demo_buffer = None
+
+    def add_demos(self, transitions: DemoTransitions) -> int:
+        """Put ``transitions`` in the demo part (replacing earlier demos); return how many."""
+        online: ReplayBuffer = self  # type: ignore[assignment]
+        self.demo_buffer = self.demo_part_class(
+            max(len(transitions), 1) + 1,
+            online.observation_space,
+            online.action_space,
+            device=online.device,
+            n_envs=1,
+            handle_timeout_termination=online.handle_timeout_termination,
+        )
+        return add_transitions(self.demo_buffer, transitions)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> Any:
+        online: ReplayBuffer = super()  # type: ignore[assignment]
+        demo_size = 0 if self.demo_buffer is None else self.demo_buffer.size()
+        if demo_size == 0:
+            return online.sample(batch_size, env=env)
+        assert self.demo_buffer is not None
+        n_demo = batch_size if self.size() == 0 else int(round(batch_size * self.demo_ratio))  # type: ignore[attr-defined]
+        if n_demo == 0:
+            return online.sample(batch_size, env=env)
+        demo = self.demo_buffer.sample(n_demo, env=env)
+        if n_demo == batch_size:
+            return demo
+        return _concatenated(online.sample(batch_size - n_demo, env=env), demo)
+
+
+def _concatenated(first: Any, second: Any) -> Any:
+    """Two batches of 1-step samples as one (``Dict`` observations key by key)."""
+
+    def cat(a: Any, b: Any) -> Any:
+        return {key: th.cat([a[key], b[key]]) for key in a} if isinstance(a, dict) else th.cat([a, b])
+
+    # Both parts are plain 1-step buffers (no n-step discounts), so the first five fields are all there is.
+    return type(first)(*(cat(a, b) for a, b in zip(first[:5], second[:5], strict=True)))
+
+
+class DemoMixReplayBuffer(_DemoMix, ReplayBuffer):
     """A replay buffer with a separate demo buffer; each batch holds a fixed fraction of demo transitions.
 
     As in RLPD: ``round(batch_size * demo_ratio)`` samples come from the demos, the rest from the
     online data (all from the demos while there is no online data yet). Pass it as
     ``replay_buffer_class=DemoMixReplayBuffer, replay_buffer_kwargs={"demo_ratio": 0.5}``; the
-    demo part is sized to the demos when they are added (:meth:`add_demos`).
+    demo part is sized to the demos when they are added (:meth:`add_demos`). For image
+    observations the algorithms of dgql build :class:`PixelDemoMixReplayBuffer` instead
+    (:func:`frame_once_buffer_class`).
 
     Args:
         buffer_size: capacity of the online part.
@@ -277,35 +329,78 @@ class DemoMixReplayBuffer(ReplayBuffer):
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
         )
-        self.demo_ratio = float(demo_ratio)
-        self.demo_buffer: ReplayBuffer | None = None
+        self._init_demo_mix(demo_ratio)
 
-    def add_demos(self, transitions: DemoTransitions) -> int:
-        """Put ``transitions`` in the demo part (replacing earlier demos); return how many."""
-        self.demo_buffer = ReplayBuffer(
-            max(len(transitions), 1) + 1,
-            self.observation_space,
-            self.action_space,
-            device=self.device,
-            n_envs=1,
-            handle_timeout_termination=self.handle_timeout_termination,
+
+class PixelDemoMixReplayBuffer(_DemoMix, PixelReplayBuffer):
+    """:class:`DemoMixReplayBuffer` for camera frames: both parts store about one ``uint8`` frame a transition.
+
+    The online part is a :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer` (refused before allocating
+    when a full one would not fit in memory), and so is the demo part: a 200,000-transition buffer
+    of 64 px RGB frames takes ~2.5 GB instead of SB3's ~4.9 GB. Samples are the same transitions
+    :class:`DemoMixReplayBuffer` gives (``uint8`` frames, channel-first), also for ``Dict``
+    observations with one image entry (``proprioception=True``).
+
+    Args:
+        buffer_size: capacity of the online part.
+        observation_space: an image ``Box`` (``uint8``), or a ``Dict`` with exactly one image entry.
+        action_space: the action space.
+        device: torch device of the samples.
+        n_envs: number of envs adding online data.
+        optimize_memory_usage: must be False (see :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer`).
+        handle_timeout_termination: see SB3's ``ReplayBuffer``.
+        store_terminal_frames: see :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer`.
+        demo_ratio: fraction of each batch drawn from the demos, in ``[0, 1]``.
+    """
+
+    demo_part_class = PixelReplayBuffer
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        store_terminal_frames: bool = False,
+        demo_ratio: float = 0.5,
+    ) -> None:
+        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+            store_terminal_frames=store_terminal_frames,
         )
-        return add_transitions(self.demo_buffer, transitions)
+        self._init_demo_mix(demo_ratio)
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        demo_size = 0 if self.demo_buffer is None else self.demo_buffer.size()
-        if demo_size == 0:
-            return super().sample(batch_size, env=env)
-        assert self.demo_buffer is not None
-        n_demo = batch_size if self.size() == 0 else int(round(batch_size * self.demo_ratio))
-        if n_demo == 0:
-            return super().sample(batch_size, env=env)
-        demo = self.demo_buffer.sample(n_demo, env=env)
-        if n_demo == batch_size:
-            return demo
-        online = super().sample(batch_size - n_demo, env=env)
-        # Both parts are plain 1-step buffers (no n-step discounts), so the fields concatenate.
-        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(online[:5], demo[:5], strict=True)))
+
+def frame_once_buffer_class(
+    buffer_class: type[ReplayBuffer] | None, observation_space: spaces.Space, optimize_memory_usage: bool = False
+) -> type[ReplayBuffer] | None:
+    """The replay buffer class an off-policy algorithm builds: for images, one that stores each frame once.
+
+    With image observations (or a ``Dict`` with an image) ``None`` (SB3's choice) becomes
+    :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer` and :class:`DemoMixReplayBuffer` becomes
+    :class:`PixelDemoMixReplayBuffer`; state observations, ``optimize_memory_usage=True`` (SB3's own
+    one-frame layout) and any other class keep ``buffer_class``. QT-Opt (and CQL-QT-Opt) and AWAC
+    call it when they build their buffer.
+    """
+    from dgql_sb3.qtopt.encoders import has_image  # here: the qtopt package imports this module
+
+    if optimize_memory_usage or not has_image(observation_space):
+        return buffer_class
+    if buffer_class is None:
+        return PixelReplayBuffer
+    if buffer_class is DemoMixReplayBuffer:
+        return PixelDemoMixReplayBuffer
+    return buffer_class
 
 
 def add_demos_to_buffer(
@@ -316,10 +411,11 @@ def add_demos_to_buffer(
 ) -> int:
     """Replay ``demos`` (see :func:`demo_transitions`) and add them to ``buffer``; return how many.
 
-    A :class:`DemoMixReplayBuffer` receives them in its demo part, any other buffer among its data.
+    A :class:`DemoMixReplayBuffer` (or :class:`PixelDemoMixReplayBuffer`) receives them in its demo part, any
+    other buffer among its data.
     """
     transitions = demos if isinstance(demos, DemoTransitions) else demo_transitions(demos, env_id, env_kwargs)
-    if isinstance(buffer, DemoMixReplayBuffer):
+    if isinstance(buffer, _DemoMix):
         return buffer.add_demos(transitions)
     return add_transitions(buffer, transitions)
 
@@ -344,15 +440,15 @@ def demo_mix_buffer(
     if demo_ratio is None:
         return replay_buffer_class, replay_buffer_kwargs
     ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
-    if replay_buffer_class not in (None, DemoMixReplayBuffer):
+    if replay_buffer_class not in (None, DemoMixReplayBuffer, PixelDemoMixReplayBuffer):
         assert replay_buffer_class is not None
         raise ValueError(
-            f"demo_ratio={demo_ratio} uses a DemoMixReplayBuffer; it cannot go with "
-            f"replay_buffer_class={replay_buffer_class.__name__}"
+            f"demo_ratio={demo_ratio} uses a DemoMixReplayBuffer (or PixelDemoMixReplayBuffer); it cannot go "
+            f"with replay_buffer_class={replay_buffer_class.__name__}"
         )
     if replay_buffer_kwargs and "demo_ratio" in replay_buffer_kwargs:
         raise ValueError("demo_ratio is given both as an argument and in replay_buffer_kwargs; give it once")
-    return DemoMixReplayBuffer, {**(replay_buffer_kwargs or {}), "demo_ratio": ratio}
+    return replay_buffer_class or DemoMixReplayBuffer, {**(replay_buffer_kwargs or {}), "demo_ratio": ratio}
 
 
 class DemoLearnerMixin:

@@ -37,7 +37,8 @@ Pendulum-v1:
 # From the 64 px camera: the tuned state entry below (awac_lambda 0.1, gamma 0.97, [64, 64] heads, a
 # 200,000 buffer) with the pixel pieces of qtopt.yml's image entry: CnnPolicy is QT-Opt's PixelEncoder
 # (dgql_sb3/qtopt/encoders.py), DrQ's random shifts (pad 4) on s and s', batch 32. Not tuned on pixels
-# (docs/results/pixels.md). Its buffer keeps two frames a transition (~4.9 GB at 200,000).
+# (docs/results/pixels.md). Its buffer is a PixelDemoMixReplayBuffer (dgql_sb3/buffers.py): one uint8 frame
+# a transition in both parts, ~2.5 GB at 200,000 (SB3's two-frame buffer: ~4.9 GB).
 DGQL/BinGrasp-v0:
   n_timesteps: 400000
   policy: CnnPolicy

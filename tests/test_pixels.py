@@ -440,3 +440,65 @@ def test_awac_and_bc_shift_the_frames_they_learn_from_and_refuse_bad_pads(algo: 
         cls("CnnPolicy", env, augmentation_pad=32, policy_kwargs=dict(TINY), **extra)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="the observations have none"):
         cls("MlpPolicy", gym.make(STATE_ID), augmentation_pad=4, **extra)  # type: ignore[arg-type]
+
+
+@pytest.mark.robot
+def test_awacs_demo_mix_buffer_keeps_each_frame_once_and_samples_what_sb3s_would() -> None:
+    """Image AWAC with ``demo_ratio``: both parts store one frame a transition, the batches are SB3's two-frame ones."""
+    from dgql_envs.demos import load_demos
+    from dgql_sb3 import AWAC
+    from dgql_sb3.buffers import DemoMixReplayBuffer, PixelDemoMixReplayBuffer, demo_transitions
+
+    shipped = load_demos(dgql_envs.shipped_demos("bingrasp_100.npz"))
+    two = dataclasses.replace(shipped, demos=shipped.demos[:2])
+    kwargs = {"image_size": 32}
+    model = AWAC("CnnPolicy", gym.make(IMAGE_ID, time_limit=4, **kwargs), demos=two, demo_env_kwargs=kwargs,
+                 demo_ratio=0.5, buffer_size=200, learning_starts=10**6, seed=0, policy_kwargs=dict(TINY),
+                 device="cpu")  # fmt: skip
+    mixed = model.replay_buffer
+    assert isinstance(mixed, PixelDemoMixReplayBuffer)
+    reference = DemoMixReplayBuffer(200, model.observation_space, model.action_space, device="cpu", demo_ratio=0.5)
+    original_add = mixed.add
+
+    def add_both(*args, **kw) -> None:
+        reference.add(*args, **kw)
+        original_add(*args, **kw)
+
+    mixed.add = add_both  # type: ignore[method-assign]
+    model.learn(40)
+    assert reference.add_demos(demo_transitions(two, IMAGE_ID, kwargs)) == model.num_demo_transitions > 0
+    assert isinstance(mixed.demo_buffer, PixelReplayBuffer) and mixed.size() == reference.size() == 40
+    # about one frame a transition in each part, against SB3's two
+    for ours, theirs in ((mixed, reference), (mixed.demo_buffer, reference.demo_buffer)):
+        assert theirs is not None
+        ours_bytes = ours.frames[: ours.size()].nbytes + ours.side_frames.nbytes
+        theirs_bytes = theirs.observations[: theirs.size()].nbytes + theirs.next_observations[: theirs.size()].nbytes
+        assert ours_bytes < 0.8 * theirs_bytes, (ours_bytes, theirs_bytes)
+    for seed in range(3):
+        np.random.seed(seed)  # noqa: NPY002  (SB3's buffers sample with numpy's global generator)
+        ours = mixed.sample(16)
+        np.random.seed(seed)  # noqa: NPY002
+        theirs = reference.sample(16)
+        assert ours.observations.dtype == th.uint8 and tuple(ours.observations.shape) == (16, 3, 32, 32)
+        for field in ("observations", "actions", "dones", "rewards"):
+            assert th.equal(getattr(ours, field), getattr(theirs, field)), field
+        read = theirs.dones[:, 0] == 0  # a TD target reads the next frame only there
+        assert th.equal(ours.next_observations[read], theirs.next_observations[read])
+    model.train(gradient_steps=2, batch_size=16)  # the learner takes the mixed batches
+
+
+def test_image_observations_get_the_frame_once_buffers_and_others_keep_theirs() -> None:
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from dgql_sb3.buffers import DemoMixReplayBuffer, PixelDemoMixReplayBuffer, frame_once_buffer_class
+
+    image = spaces.Box(0, 255, FRAME, np.uint8)
+    with_vector = spaces.Dict({"image": image, "proprio": spaces.Box(-1, 1, (8,), np.float32)})
+    state = spaces.Box(-1, 1, (50,), np.float32)
+    for space in (image, with_vector):
+        assert frame_once_buffer_class(None, space) is PixelReplayBuffer
+        assert frame_once_buffer_class(DemoMixReplayBuffer, space) is PixelDemoMixReplayBuffer
+        assert frame_once_buffer_class(DictReplayBuffer, space) is DictReplayBuffer  # a class asked for is kept
+        assert frame_once_buffer_class(None, space, optimize_memory_usage=True) is None  # SB3's own one-frame layout
+    assert frame_once_buffer_class(None, state) is None
+    assert frame_once_buffer_class(DemoMixReplayBuffer, state) is DemoMixReplayBuffer

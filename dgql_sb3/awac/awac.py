@@ -24,7 +24,7 @@ from dgql_sb3.awac.policies import (
     MlpPolicy,
     MultiInputPolicy,
 )
-from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer
+from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer, frame_once_buffer_class
 from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
@@ -168,6 +168,10 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
+        # image observations: a buffer that keeps each frame once (a demo-mix one with demo_ratio)
+        self.replay_buffer_class = frame_once_buffer_class(
+            self.replay_buffer_class, self.observation_space, self.optimize_memory_usage
+        )
         super()._setup_model()
         self.actor = self.policy.actor
         self.critic = self.policy.critic

@@ -16,8 +16,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
-from dgql_sb3.pixel_buffer import PixelReplayBuffer
-from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, has_image, shifted_samples
+from dgql_sb3.buffers import frame_once_buffer_class
+from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
 from dgql_sb3.qtopt.policies import (
     CnnPolicy,
     ContinuousQNetwork,
@@ -82,7 +82,8 @@ class QTOpt(OffPolicyAlgorithm):
 
     With image observations (an image ``Box`` or a ``Dict`` with one) and no ``replay_buffer_class``,
     the replay buffer is a :class:`~dgql_sb3.pixel_buffer.PixelReplayBuffer` (``uint8`` frames,
-    about one per transition).
+    about one per transition); a :class:`~dgql_sb3.buffers.DemoMixReplayBuffer` becomes its
+    frame-once twin (:func:`~dgql_sb3.buffers.frame_once_buffer_class`).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -192,8 +193,9 @@ class QTOpt(OffPolicyAlgorithm):
         default = inspect.signature(self.policy_class).parameters.get("features_extractor_class")
         extractor = self.policy_kwargs.get("features_extractor_class", None if default is None else default.default)
         refuse_flattened_images(extractor, self.observation_space)
-        if self.replay_buffer_class is None and not self.optimize_memory_usage and has_image(self.observation_space):
-            self.replay_buffer_class = PixelReplayBuffer
+        self.replay_buffer_class = frame_once_buffer_class(
+            self.replay_buffer_class, self.observation_space, self.optimize_memory_usage
+        )
         super()._setup_model()
         self._create_aliases()
         pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
