@@ -25,13 +25,13 @@ from dgql_sb3.awac.policies import (
     MultiInputPolicy,
 )
 from dgql_sb3.buffers import DemoLearnerMixin, demo_mix_buffer, frame_once_buffer_class
-from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
+from dgql_sb3.qtopt.encoders import ShiftAugmentationMixin
 from dgql_sb3.qtopt.policies import ContinuousQNetwork
 
 SelfAWAC = TypeVar("SelfAWAC", bound="AWAC")
 
 
-class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
+class AWAC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
     """Advantage-weighted actor-critic (Nair et al. 2020), for ``Discrete`` and ``Box`` actions.
 
     Paper: https://arxiv.org/abs/2006.09359 (Algorithm 1). The critic is trained by TD with the
@@ -159,10 +159,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         self.awac_lambda = float(awac_lambda)
         self.max_weight = float(max_weight)
         self.n_action_samples = n_action_samples
-        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
-        self.augmentation_pad = augmentation_pad
-        if env is not None:
-            check_augmentation_pad(augmentation_pad, self.observation_space)
+        self._init_augmentation(augmentation_pad, env)
         self.offline_done = False
         if _init_setup_model:
             self._setup_model()
@@ -176,8 +173,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         self.actor = self.policy.actor
         self.critic = self.policy.critic
         self.critic_target = self.policy.critic_target
-        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
-        self.augment = RandomShiftsAug(pad) if pad > 0 else None
+        self._setup_augmentation()
         self._demos_added = False
 
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
@@ -210,9 +206,7 @@ class AWAC(DemoLearnerMixin, OffPolicyAlgorithm):
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         critic_losses, actor_losses, advantages, weights_mean = [], [], [], []
         for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            if self.augment is not None:
-                data = shifted_samples(self.augment, data, self.observation_space)
+            data = self._sample_replay(batch_size)
             discounts = data.discounts if data.discounts is not None else self.gamma
             with th.no_grad():
                 next_value = self._expected_min_q(

@@ -19,7 +19,7 @@ from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource
 from dgql_sb3.bc.policies import BCPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
 from dgql_sb3.buffers import DemoLearnerMixin, DemoTransitions, add_transitions, demo_transitions
-from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
+from dgql_sb3.qtopt.encoders import ShiftAugmentationMixin
 
 SelfBC = TypeVar("SelfBC", bound="BC")
 
@@ -43,7 +43,7 @@ def with_expert_labels(transitions: DemoTransitions, demo_set: DemoSet) -> DemoT
     return dataclasses.replace(transitions, actions=labels.astype(transitions.actions.dtype, copy=False))
 
 
-class BC(DemoLearnerMixin, OffPolicyAlgorithm):
+class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
     """Behaviour cloning (Pomerleau 1989; paper ref. [2]) on demo (observation, action) pairs.
 
     The demos are replayed through their env (:func:`dgql_sb3.buffers.demo_transitions`) into a
@@ -139,10 +139,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
             raise ValueError(f"labels must be 'expert' or 'executed', got {labels!r}")
         self.demos = demos
         self.labels = labels
-        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
-        self.augmentation_pad = augmentation_pad
-        if env is not None:
-            check_augmentation_pad(augmentation_pad, self.observation_space)
+        self._init_augmentation(augmentation_pad, env)
         self.demo_env_id = demo_env_id
         self.demo_env_kwargs = demo_env_kwargs
         if _init_setup_model:
@@ -150,8 +147,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
-        self.augment = RandomShiftsAug(pad) if pad > 0 else None
+        self._setup_augmentation()
         self._demos_added = False
 
     def _add_demos_once(self) -> None:
@@ -204,9 +200,7 @@ class BC(DemoLearnerMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         losses, accuracies = [], []
         for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            if self.augment is not None:
-                data = shifted_samples(self.augment, data, self.observation_space)
+            data = self._sample_replay(batch_size)
             loss = self.policy.bc_loss(data.observations, data.actions)
             self.policy.optimizer.zero_grad()
             loss.backward()

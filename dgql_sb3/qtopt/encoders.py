@@ -310,11 +310,42 @@ def shifted_samples(augment: RandomShiftsAug, data: SamplesT, observation_space:
     return data._replace(observations=shift(data.observations), next_observations=shift(data.next_observations))
 
 
+
+class ShiftAugmentationMixin:
+    """An off-policy algorithm's ``augmentation_pad``: checked, built and applied to its replay samples.
+
+    QT-Opt, AWAC and BC mix it in: ``__init__`` calls :meth:`_init_augmentation` (the pad is checked
+    at once when there is an env; after ``load`` by :meth:`_setup_augmentation`, once the spaces are
+    known), ``_setup_model`` calls :meth:`_setup_augmentation`, and ``train`` draws its batches with
+    :meth:`_sample_replay` (DrQ's shifts on ``s`` and ``s'`` when the pad is > 0).
+    """
+
+    augmentation_pad: int
+    augment: RandomShiftsAug | None
+    observation_space: spaces.Space
+    replay_buffer: Any
+    _vec_normalize_env: Any
+
+    def _init_augmentation(self, augmentation_pad: int, env: Any) -> None:
+        self.augmentation_pad = augmentation_pad
+        if env is not None:
+            check_augmentation_pad(augmentation_pad, self.observation_space)
+
+    def _setup_augmentation(self) -> None:
+        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
+        self.augment = RandomShiftsAug(pad) if pad > 0 else None
+
+    def _sample_replay(self, batch_size: int) -> Any:
+        """A batch of the replay buffer, its images shifted if the pad is > 0."""
+        data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+        return data if self.augment is None else shifted_samples(self.augment, data, self.observation_space)
+
 __all__ = [
     "DEFAULT_CONV_LAYERS",
     "KEYPOINT_CONV_LAYERS",
     "PixelEncoder",
     "RandomShiftsAug",
+    "ShiftAugmentationMixin",
     "SpatialSoftmax",
     "check_augmentation_pad",
     "has_image",

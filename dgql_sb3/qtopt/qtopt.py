@@ -17,7 +17,7 @@ from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_nam
 from torch.nn import functional as F
 
 from dgql_sb3.buffers import frame_once_buffer_class
-from dgql_sb3.qtopt.encoders import RandomShiftsAug, check_augmentation_pad, shifted_samples
+from dgql_sb3.qtopt.encoders import ShiftAugmentationMixin
 from dgql_sb3.qtopt.policies import (
     CnnPolicy,
     ContinuousQNetwork,
@@ -34,7 +34,7 @@ _LOSSES = ("mse", "huber")
 EXPLORATION_MODES = ("uniform", "one_dimension")
 
 
-class QTOpt(OffPolicyAlgorithm):
+class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
     """QT-Opt: a Q(s, a) critic for ``Box`` actions, maximised over actions by the cross-entropy method.
 
     Paper: https://arxiv.org/abs/1806.10293 (section 4.2). The TD target is the clipped double-Q
@@ -178,10 +178,7 @@ class QTOpt(OffPolicyAlgorithm):
         self.exploration_mode = exploration_mode
         self.target_update_interval = target_update_interval
         self.loss = loss
-        # Without an env (``load``) the pad is checked by _setup_model, once the spaces are known.
-        self.augmentation_pad = augmentation_pad
-        if env is not None:
-            check_augmentation_pad(augmentation_pad, self.observation_space)
+        self._init_augmentation(augmentation_pad, env)
         self.max_grad_norm = max_grad_norm
         self.exploration_rate = 0.0
         if _init_setup_model:
@@ -198,8 +195,7 @@ class QTOpt(OffPolicyAlgorithm):
         )
         super()._setup_model()
         self._create_aliases()
-        pad = check_augmentation_pad(getattr(self, "augmentation_pad", 0), self.observation_space)
-        self.augment = RandomShiftsAug(pad) if pad > 0 else None
+        self._setup_augmentation()
         self.batch_norm_stats = get_parameters_by_name(self.q_net, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.q_net_target, ["running_"])
         self.exploration_schedule = LinearSchedule(
@@ -243,9 +239,7 @@ class QTOpt(OffPolicyAlgorithm):
         losses, q_means, target_means = [], [], []
         extras: dict[str, list[float]] = {}
         for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            if self.augment is not None:
-                data = shifted_samples(self.augment, data, self.observation_space)
+            data = self._sample_replay(batch_size)
             target_q = self.td_target(data)
             # Features once per state; every head reads them.
             features = self.q_net.features(data.observations)
