@@ -189,6 +189,25 @@ def test_a_guide_variant_can_change_its_learner_apart_from_its_clone(tmp_path: P
     assert not (tmp_path / "dgql").exists()  # all or nothing
 
 
+
+def test_a_guide_variant_can_change_its_curriculums_number_of_stages(tmp_path: Path) -> None:
+    """``curriculum.env_kwargs.num_stages`` lands in ``DGQL/Guided-v0``'s entry, which the guide's job reads."""
+    folder = tmp_path / "hyperparams"
+    grasping_tuning.write_variant_hyperparams(folder, "guide", QUICK, ("curriculum.env_kwargs.num_stages=5",))
+    shipped = {name: yaml.safe_load((grasping.HYPERPARAMS_DIR / name).read_text()) for name in ("qtopt.yml", "bc.yml")}
+    written = {name: yaml.safe_load((folder / name).read_text()) for name in ("qtopt.yml", "bc.yml")}
+    guided = shipped["qtopt.yml"][grasping.GUIDED_ID]
+    expected = {**guided, "env_kwargs": {**guided["env_kwargs"], "num_stages": 5}}
+    assert written["qtopt.yml"][grasping.GUIDED_ID] == expected
+    assert written["bc.yml"] == shipped["bc.yml"]
+    assert written["qtopt.yml"][QUICK.plain_id] == shipped["qtopt.yml"][QUICK.plain_id]
+    # dgql's curriculum is its own entry: the same item sets its env kwarg there
+    grasping_tuning.write_variant_hyperparams(tmp_path / "dgql", "dgql", QUICK, ("curriculum.env_kwargs.num_stages=7",))
+    dgql = yaml.safe_load((tmp_path / "dgql" / "qtopt.yml").read_text())[QUICK.replay_id]
+    assert dgql["env_kwargs"]["num_stages"] == 7
+    with pytest.raises(ValueError, match="bc has no curriculum"):
+        grasping_tuning.write_variant_hyperparams(tmp_path / "bc", "bc", QUICK, ("curriculum.env_kwargs.num_stages=5",))
+
 def test_an_observation_variant_changes_what_every_method_sees() -> None:
     """``--observation`` sets an env kwarg in every entry the suite reads, so the comparison stays fair."""
     pixels = grasping.PRESETS["pixels"]

@@ -26,7 +26,8 @@ observation of *every* method (an env kwarg in each entry the suite reads; a var
 e.g. ``--preset pixels --method dgql --variant proprio --observation proprioception=true --set
 policy=MultiInputPolicy``. The guide also takes ``learner.KEY=VALUE`` items for its learner (QT-Opt, whose
 entry is ``qtopt.yml``'s plain one): ``--method guide --variant learner-gamma0.95 --set
-learner.gamma=0.95``.
+learner.gamma=0.95``. ``curriculum.env_kwargs.KEY=VALUE`` sets an env kwarg of the curriculum's entry
+(for the guide ``DGQL/Guided-v0``'s, e.g. its number of stages: ``--set curriculum.env_kwargs.num_stages=5``).
 """
 
 from __future__ import annotations
@@ -85,8 +86,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
                         help="name of this variant (a folder name; 'default': no --set items)")  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="changes to the method's YAML entry (env_kwargs.KEY=VALUE for env kwargs, "
-                             "curriculum.KEY=VALUE for its curriculum callback, learner.KEY=VALUE for the "
-                             "guide's QT-Opt learner)")  # fmt: skip
+                             "curriculum.KEY=VALUE for its curriculum callback, curriculum.env_kwargs.KEY=VALUE "
+                             "for its curriculum's env kwargs, learner.KEY=VALUE for the guide's QT-Opt "
+                             "learner)")  # fmt: skip
     parser.add_argument("--observation", nargs="*", default=[], metavar="KEY=VALUE",
                         help="env kwargs of the observation, set in every method's entry (the comparison's "
                              "observation changes with them: all methods see the same)")  # fmt: skip
@@ -158,6 +160,9 @@ def write_variant_hyperparams(folder: Path, method: str, preset: grasping.Preset
         for item in items:  # dgql's and sac's curriculum lives in their own entry: one write of it
             if item in learner:
                 targets.setdefault(LEARNER_ENTRIES[method], []).append(item.removeprefix("learner."))
+                continue
+            if item.startswith("curriculum.env_kwargs."):  # an env kwarg of the curriculum's entry (K)
+                targets.setdefault(CURRICULUM_ENTRIES[method], []).append(item.removeprefix("curriculum."))
                 continue
             target = CURRICULUM_ENTRIES[method] if item in curriculum else grasping.METHOD_ENTRIES[method][0]
             targets.setdefault(target, []).append(item)
