@@ -245,7 +245,9 @@ class _DemoMix:
     #: The class of the demo part (a plain SB3 buffer, or a frame-once one for images).
     demo_part_class: type[ReplayBuffer] = ReplayBuffer
 
-    def _init_demo_mix(self, demo_ratio: float) -> None:
+    def __init__(self, *args: Any, demo_ratio: float = 0.5, **kwargs: Any) -> None:
+        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
+        super().__init__(*args, **kwargs)  # the buffer's own arguments (SB3's, or the pixel buffer's)
         self.demo_ratio = float(demo_ratio)
         self.demo_buffer = None
 
@@ -308,29 +310,6 @@ class DemoMixReplayBuffer(_DemoMix, ReplayBuffer):
         demo_ratio: fraction of each batch drawn from the demos, in ``[0, 1]``.
     """
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        demo_ratio: float = 0.5,
-    ) -> None:
-        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device=device,
-            n_envs=n_envs,
-            optimize_memory_usage=optimize_memory_usage,
-            handle_timeout_termination=handle_timeout_termination,
-        )
-        self._init_demo_mix(demo_ratio)
-
 
 class PixelDemoMixReplayBuffer(_DemoMix, PixelReplayBuffer):
     """:class:`DemoMixReplayBuffer` for camera frames: both parts store about one ``uint8`` frame a transition.
@@ -354,31 +333,6 @@ class PixelDemoMixReplayBuffer(_DemoMix, PixelReplayBuffer):
     """
 
     demo_part_class = PixelReplayBuffer
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        store_terminal_frames: bool = False,
-        demo_ratio: float = 0.5,
-    ) -> None:
-        demo_ratio = finite_number("demo_ratio", demo_ratio, low=0.0, high=1.0)
-        super().__init__(
-            buffer_size,
-            observation_space,
-            action_space,
-            device=device,
-            n_envs=n_envs,
-            optimize_memory_usage=optimize_memory_usage,
-            handle_timeout_termination=handle_timeout_termination,
-            store_terminal_frames=store_terminal_frames,
-        )
-        self._init_demo_mix(demo_ratio)
 
 
 def frame_once_buffer_class(
