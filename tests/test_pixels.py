@@ -36,6 +36,17 @@ def _pixel_buffer(size: int, **kwargs) -> PixelReplayBuffer:
     )
 
 
+
+def _mirror_adds(buffer: ReplayBuffer, reference: ReplayBuffer) -> None:
+    """Every transition the learner adds to ``buffer`` goes to ``reference`` too (to compare what they store)."""
+    original_add = buffer.add
+
+    def add_both(*args, **kwargs) -> None:
+        reference.add(*args, **kwargs)
+        original_add(*args, **kwargs)
+
+    buffer.add = add_both  # type: ignore[method-assign]
+
 # -- the buffer (pure: synthetic frames) ------------------------------------------------------------
 def test_buffer_stores_one_uint8_frame_per_transition_and_gives_next_observations_across_episode_ends() -> None:
     """Episodes that go on, terminate and time out; every sample's next observation is the one added."""
@@ -284,13 +295,7 @@ def test_pixel_buffer_matches_sb3s_replay_buffer_on_a_real_rollout_with_time_out
     reference = ReplayBuffer(200, model.observation_space, model.action_space, device="cpu")
     pixel = model.replay_buffer
     assert isinstance(pixel, PixelReplayBuffer)
-    original_add = pixel.add
-
-    def add_both(*args, **kwargs) -> None:
-        reference.add(*args, **kwargs)
-        original_add(*args, **kwargs)
-
-    pixel.add = add_both  # type: ignore[method-assign]
+    _mirror_adds(pixel, reference)
     model.learn(120)
     rows = np.arange(pixel.size())
     envs = np.zeros_like(rows)
@@ -458,13 +463,7 @@ def test_awacs_demo_mix_buffer_keeps_each_frame_once_and_samples_what_sb3s_would
     mixed = model.replay_buffer
     assert isinstance(mixed, PixelDemoMixReplayBuffer)
     reference = DemoMixReplayBuffer(200, model.observation_space, model.action_space, device="cpu", demo_ratio=0.5)
-    original_add = mixed.add
-
-    def add_both(*args, **kw) -> None:
-        reference.add(*args, **kw)
-        original_add(*args, **kw)
-
-    mixed.add = add_both  # type: ignore[method-assign]
+    _mirror_adds(mixed, reference)
     model.learn(40)
     assert reference.add_demos(demo_transitions(two, IMAGE_ID, kwargs)) == model.num_demo_transitions > 0
     assert isinstance(mixed.demo_buffer, PixelReplayBuffer) and mixed.size() == reference.size() == 40
