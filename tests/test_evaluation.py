@@ -137,3 +137,34 @@ def test_the_command_refuses_a_folder_that_is_not_a_suite(tmp_path):
 
     with pytest.raises(SystemExit):
         final_eval.main(["--out", str(tmp_path)])
+
+
+@pytest.mark.robot
+def test_greedy_cem_re_evaluates_qtopt_jobs_under_their_own_key(tmp_path):
+    """``--greedy-cem`` evaluates a saved QT-Opt-based job with another greedy CEM, beside its final_eval."""
+    from dgql_sb3.experiments import final_eval
+
+    (tmp_path / "jobs").mkdir()
+    (tmp_path / "models").mkdir()
+    source = REPO / "docs" / "grasping"
+    for name in ("dgql__demos100__seed0", "bc__demos100__seed0"):
+        record = json.loads((source / "jobs" / f"{name}.json").read_text())
+        record.pop("greedy_cem_eval", None)  # the suite's own, on the held-out scenes
+        (tmp_path / "jobs" / f"{name}.json").write_text(json.dumps(record))
+        for suffix in (".zip", ".vecnormalize.pkl"):
+            shutil.copy(source / "models" / f"{name}{suffix}", tmp_path / "models" / f"{name}{suffix}")
+    before = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "jobs").glob("*.json")}
+    thorough = ["--out", str(tmp_path), "--scenes", "2", "--first-seed", "2000000", "--greedy-cem", "128,8,3"]
+    assert [job for job, _ in final_eval.main(thorough)] == ["dgql__demos100__seed0"]  # BC has no argmax: skipped
+    stored = json.loads((tmp_path / "jobs" / "dgql__demos100__seed0.json").read_text())
+    assert stored["greedy_cem_eval"]["greedy_cem"] == [128, 8, 3] and stored["greedy_cem_eval"]["scenes"] == 2
+    assert {k: v for k, v in stored.items() if k != "greedy_cem_eval"} == before["dgql__demos100__seed0"]
+    assert json.loads((tmp_path / "jobs" / "bc__demos100__seed0.json").read_text()) == before["bc__demos100__seed0"]
+    assert final_eval.main(thorough) == []  # done for these scenes and this CEM
+    assert [job for job, _ in final_eval.main([*thorough[:-1], "96,8,3"])] == ["dgql__demos100__seed0"]
+    for bad in (["--greedy-cem", "64,6"], ["--greedy-cem", "4,6,2"], ["--greedy-cem", "64,6,2", "--key", "final_eval"]):
+        with pytest.raises(SystemExit):
+            final_eval.main(["--out", str(tmp_path), *bad])
+    with pytest.raises(ValueError, match="no CEM argmax"):
+        final_eval.evaluate_job(tmp_path / "jobs" / "bc__demos100__seed0.json", tmp_path / "models", 1, 2_000_000,
+                                "greedy_cem_eval", (64, 6, 2))  # fmt: skip

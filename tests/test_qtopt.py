@@ -17,10 +17,11 @@ from tests.point_reach import ENV_ID, IMAGE_ENV_ID, assert_same_predictions, bin
 TINY = dict(net_arch=[32, 32])
 
 
-def _point_qtopt(seed: int = 0, **kwargs) -> QTOpt:
+def _point_qtopt(seed: int = 0, policy_kwargs: dict | None = None, **kwargs) -> QTOpt:
     return QTOpt(
-        "MlpPolicy", gym.make(ENV_ID), seed=seed, learning_starts=100, batch_size=32, policy_kwargs=TINY,
-        gamma=0.9, tau=0.05, exploration_initial_eps=0.3, exploration_final_eps=0.1, **kwargs,
+        "MlpPolicy", gym.make(ENV_ID), seed=seed, learning_starts=100, batch_size=32,
+        policy_kwargs=policy_kwargs or TINY, gamma=0.9, tau=0.05, exploration_initial_eps=0.3,
+        exploration_final_eps=0.1, **kwargs,
     )  # fmt: skip
 
 
@@ -155,3 +156,38 @@ def test_one_dimension_exploration_redraws_one_component_of_the_greedy_action() 
     assert np.all(changed["one_dimension"].sum(axis=1) == 1)  # one component redrawn, the rest greedy
     assert np.bincount(np.argmax(changed["one_dimension"], axis=1), minlength=6).min() >= 15  # each of the 6
     assert np.mean(changed["uniform"].sum(axis=1) == 6) > 0.95  # a whole new action
+
+
+def test_greedy_cem_searches_greedy_actions_only_and_is_saved(tmp_path: Path) -> None:
+    """``greedy_cem`` changes the CEM of ``predict(deterministic=True)``; exploration and the TD target keep theirs."""
+    model = _point_qtopt(seed=4, policy_kwargs=dict(**TINY, greedy_cem=(128, 8, 3)))
+    model.learn(150)
+    rows: list[int] = []
+    model.q_net.heads[0].action_layer.register_forward_hook(
+        lambda module, inputs, output: rows.append(int(np.prod(inputs[0].shape[:-1])))
+    )
+    model.observation_space.seed(0)
+    obs = np.stack([model.observation_space.sample() for _ in range(5)])
+    model.predict(obs, deterministic=True)
+    assert rows == [5 * 128] * 3  # the greedy search: 128 samples, 3 iterations
+    rows.clear()
+    model.policy.predict(obs, deterministic=False)
+    assert rows == [5 * 64] * 2  # exploration: the training CEM (64 samples, 2 iterations)
+    target_rows: list[int] = []
+    model.q_net_target.heads[0].action_layer.register_forward_hook(
+        lambda module, inputs, output: target_rows.append(int(np.prod(inputs[0].shape[:-1])))
+    )
+    model.td_target(model.replay_buffer.sample(8))
+    assert target_rows[:2] == [8 * 64, 8 * 64]  # the target's argmax: 64 samples x 2 iterations, as trained
+    model.save(tmp_path / "greedy")
+    loaded = QTOpt.load(tmp_path / "greedy")
+    assert loaded.policy.greedy_cem == (128, 8, 3)
+    assert_same_predictions(model, loaded, obs)
+    loaded.policy.greedy_cem = None  # back to the training CEM
+    assert loaded.policy.greedy_cem is None
+    with pytest.raises(ValueError, match="num_elites"):
+        loaded.policy.greedy_cem = (4, 8, 1)
+    with pytest.raises(ValueError, match="samples, elites, iterations"):
+        loaded.policy.greedy_cem = (256, 16)
+    with pytest.raises(ValueError, match="num_iterations"):
+        _point_qtopt(policy_kwargs=dict(**TINY, greedy_cem=(16, 4, 0)))

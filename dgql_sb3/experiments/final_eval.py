@@ -14,6 +14,11 @@ the jobs that finished before it existed, and for re-evaluating on more scenes (
 tool's validation scenes) under another key of the job file, leaving its ``final_eval`` as it is: a
 suite job measured on the scenes a tuning variant was, to compare the two without touching the
 held-out scenes.
+
+``--greedy-cem 256,16,3`` evaluates the QT-Opt-based jobs (DGQL, QT-Opt, the guide's learner,
+CQL-QT-Opt) with another CEM behind their greedy actions (``QTOptPolicy.greedy_cem``: samples, elites,
+iterations; training used 64, 6, 2) and stores it under ``greedy_cem_eval`` (or ``--key``) with the
+setting; the other methods have no argmax search and are skipped.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 import dgql_envs  # noqa: F401  (registers the DGQL/... ids)
 from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
+from dgql_sb3.cem import validate_cem_settings
 from dgql_sb3.evaluation import FINAL_EVAL_SCENES, FINAL_EVAL_SEED_START, FinalEval, final_evaluation
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 
@@ -55,6 +61,7 @@ class Args:
     jobs: tuple[str, ...] = ()
     report: bool = False
     key: str = "final_eval"
+    greedy_cem: tuple[int, int, int] | None = None
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -66,15 +73,22 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--jobs", nargs="+", default=[], metavar="NAME",
                         help="only these jobs (e.g. dgql__demos100__seed0); default: every job file")  # fmt: skip
     parser.add_argument("--report", action="store_true", help="rebuild grasping.{json,md,png} at the end")
-    parser.add_argument("--key", default=defaults.key,
+    parser.add_argument("--key", default=None,
                         help="the job file's key to store the evaluation under (another than final_eval: "
                              "e.g. validation_eval with --first-seed 2000000)")  # fmt: skip
+    parser.add_argument("--greedy-cem", type=cem_setting, default=None, metavar="SAMPLES,ELITES,ITERATIONS",
+                        help="evaluate QT-Opt-based jobs with this CEM behind their greedy actions (stored under "
+                             "greedy_cem_eval unless --key says another; other methods are skipped)")  # fmt: skip
     parsed = vars(parser.parse_args(argv))
+    if parsed["key"] is None:  # with another greedy CEM, final_eval stays the job's own policy's
+        parsed["key"] = defaults.key if parsed["greedy_cem"] is None else "greedy_cem_eval"
     args = Args(**{**parsed, "jobs": tuple(parsed["jobs"])})
     if args.scenes < 1:
         parser.error(f"--scenes must be >= 1, got {args.scenes}")
     if not args.key.endswith("_eval"):
         parser.error(f"--key must end with _eval (final_eval, validation_eval, ...), got {args.key!r}")
+    if args.greedy_cem is not None and args.key == "final_eval":
+        parser.error("--greedy-cem evaluates a policy other than the job's: store it under another --key")
     if args.report and args.key != "final_eval":
         parser.error("--report builds the tables from final_eval: it cannot go with another --key")
     if not (args.out / "jobs").is_dir():
@@ -95,12 +109,25 @@ def observation_of(result: dict[str, Any], where: Path) -> dict[str, Any]:
     return seen[0]
 
 
-def is_done(result: dict[str, Any], scenes: int, first_seed: int, key: str = "final_eval") -> bool:
-    """Whether the job already has an evaluation of exactly these scenes under ``key``."""
+def cem_setting(text: str) -> tuple[int, int, int]:
+    """``"256,16,3"`` -> ``(256, 16, 3)``, checked as CEM settings (samples >= elites >= 1, iterations >= 1)."""
+    try:
+        samples, elites, iterations = (int(part) for part in text.split(","))
+        validate_cem_settings(samples, elites, iterations)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected SAMPLES,ELITES,ITERATIONS (e.g. 256,16,3), got {text!r}: "
+                                         f"{error}") from None  # fmt: skip
+    return samples, elites, iterations
+
+
+def is_done(result: dict[str, Any], scenes: int, first_seed: int, key: str = "final_eval",
+            greedy_cem: tuple[int, int, int] | None = None) -> bool:  # fmt: skip
+    """Whether the job already has an evaluation of exactly these scenes (and greedy CEM) under ``key``."""
     if key not in result:
         return False
     done = FinalEval.from_record(result[key])
-    return done.scenes == scenes and done.first_seed == first_seed
+    same_cem = (None if greedy_cem is None else list(greedy_cem)) == result[key].get("greedy_cem")
+    return done.scenes == scenes and done.first_seed == first_seed and same_cem
 
 
 def load_model(models: Path, name: str, method: str) -> tuple[BaseAlgorithm, Any]:
@@ -122,17 +149,30 @@ def load_model(models: Path, name: str, method: str) -> tuple[BaseAlgorithm, Any
     return model, normalizer
 
 
-def evaluate_job(path: Path, models: Path, scenes: int, first_seed: int, key: str = "final_eval") -> FinalEval:
-    """Evaluate one job's saved model and store the result in its job file under ``key``."""
+def evaluate_job(path: Path, models: Path, scenes: int, first_seed: int, key: str = "final_eval",
+                 greedy_cem: tuple[int, int, int] | None = None) -> FinalEval:  # fmt: skip
+    """Evaluate one job's saved model and store the result in its job file under ``key``.
+
+    ``greedy_cem``: the CEM behind the greedy actions of a QT-Opt-based model (recorded beside the result).
+
+    Raises:
+        ValueError: ``greedy_cem`` for a model without a CEM argmax (AWAC, BC, SAC).
+    """
     result = json.loads(path.read_text())
     name = path.stem
     model, normalizer = load_model(models, name, result["method"])
+    record: dict[str, Any] = {}
+    if greedy_cem is not None:
+        if not isinstance(model, QTOpt):
+            raise ValueError(f"{name}: {type(model).__name__} has no CEM argmax; --greedy-cem is for QT-Opt-based jobs")
+        model.policy.greedy_cem = greedy_cem
+        record["greedy_cem"] = list(greedy_cem)
     env = gym.make(result["preset"]["plain_id"], **observation_of(result, path))
     try:
         evaluation = final_evaluation(model, env, scenes, first_seed, normalizer)
     finally:
         env.close()
-    write_json_atomically(path, {**json.loads(path.read_text()), key: evaluation.record()})
+    write_json_atomically(path, {**json.loads(path.read_text()), key: {**evaluation.record(), **record}})
     return evaluation
 
 
@@ -150,11 +190,16 @@ def main(argv: list[str] | None = None) -> list[tuple[str, FinalEval]]:
             raise SystemExit(f"no job file for {sorted(missing)} under {args.out / 'jobs'}")
     done: list[tuple[str, FinalEval]] = []
     for path in paths:
-        if is_done(json.loads(path.read_text()), args.scenes, args.first_seed, args.key):
+        result = json.loads(path.read_text())
+        if is_done(result, args.scenes, args.first_seed, args.key, args.greedy_cem):
+            continue
+        if args.greedy_cem is not None and not issubclass(MODEL_CLASSES[result["method"]], QTOpt):
+            print(f"{path.stem}: skipped: {result['method']} has no CEM argmax", flush=True)
             continue
         start = time.process_time()
         try:
-            evaluation = evaluate_job(path, args.out / "models", args.scenes, args.first_seed, args.key)
+            evaluation = evaluate_job(path, args.out / "models", args.scenes, args.first_seed, args.key,
+                                      args.greedy_cem)
         except FileNotFoundError as error:
             print(f"{path.stem}: skipped: {error}", flush=True)
             continue

@@ -16,6 +16,7 @@ them in the env's units, as for SB3's SAC/TD3.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch as th
@@ -174,6 +175,11 @@ class QTOptPolicy(BasePolicy):
         cem_iterations: CEM iterations (paper: 2).
         cem_seed: seed of the generator used for deterministic predictions, so that
             ``predict(obs, deterministic=True)`` is a function of the weights and ``obs`` only.
+        greedy_cem: ``(samples, elites, iterations)`` of the CEM behind greedy actions only
+            (``predict(obs, deterministic=True)``: curriculum and true-start checks, final
+            evaluations, deployment); exploration steps and the TD target's argmax keep the three
+            settings above. ``None`` (default): the same as those. A more thorough greedy search costs
+            per env step, not per gradient step (docs/results/figure5_guide.md, finding 26).
     """
 
     q_net: ContinuousQNetwork
@@ -197,6 +203,7 @@ class QTOptPolicy(BasePolicy):
         cem_elites: int = DEFAULT_NUM_ELITES,
         cem_iterations: int = DEFAULT_NUM_ITERATIONS,
         cem_seed: int = 0,
+        greedy_cem: Sequence[int] | None = None,
     ) -> None:
         if not isinstance(action_space, spaces.Box):
             raise ValueError(
@@ -230,7 +237,22 @@ class QTOptPolicy(BasePolicy):
         self.cem_elites = cem_elites
         self.cem_iterations = cem_iterations
         self.cem_seed = cem_seed
+        self.greedy_cem = greedy_cem
         self._build(lr_schedule)
+
+    @property
+    def greedy_cem(self) -> tuple[int, int, int] | None:
+        """The CEM ``(samples, elites, iterations)`` of greedy actions; ``None``: the training CEM's."""
+        return self._greedy_cem
+
+    @greedy_cem.setter
+    def greedy_cem(self, setting: Sequence[int] | None) -> None:
+        if setting is not None:
+            if isinstance(setting, (str, bytes)) or len(setting) != 3:
+                raise ValueError(f"greedy_cem must be (samples, elites, iterations) or None, got {setting!r}")
+            validate_cem_settings(*setting)
+            setting = (int(setting[0]), int(setting[1]), int(setting[2]))
+        self._greedy_cem = setting
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self.make_q_net()
@@ -256,22 +278,25 @@ class QTOptPolicy(BasePolicy):
         ).to(self.device)
 
     def greedy_actions(
-        self, q_net: ContinuousQNetwork, features: th.Tensor, generator: th.Generator | None = None
-    ) -> tuple[th.Tensor, th.Tensor, list[th.Tensor]]:
+        self, q_net: ContinuousQNetwork, features: th.Tensor, generator: th.Generator | None = None,
+        cem: tuple[int, int, int] | None = None,
+    ) -> tuple[th.Tensor, th.Tensor, list[th.Tensor]]:  # fmt: skip
         """CEM argmax of the first head of ``q_net`` for features ``(B, F)``.
 
+        ``cem``: ``(samples, elites, iterations)``, by default the training CEM's (``cem_samples``, ...).
         Returns the scaled actions ``(B, A)``, the first head's value there ``(B,)``, and the heads'
         state parts (for evaluating other heads at the same actions without recomputing them).
         """
+        samples, elites, iterations = cem or (self.cem_samples, self.cem_elites, self.cem_iterations)
         parts = q_net.state_parts(features)
         first = q_net.heads[0]
         result = cem_maximize(
             lambda actions: first.from_state_part(parts[0], actions),
             batch_size=features.shape[0],
             action_dim=q_net.action_dim,
-            num_samples=self.cem_samples,
-            num_elites=self.cem_elites,
-            num_iterations=self.cem_iterations,
+            num_samples=samples,
+            num_elites=elites,
+            num_iterations=iterations,
             generator=generator,
             device=features.device,
             dtype=features.dtype,
@@ -282,10 +307,10 @@ class QTOptPolicy(BasePolicy):
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        generator = None
+        generator, cem = None, None
         if deterministic:
-            generator = th.Generator(device=self.device).manual_seed(self.cem_seed)
-        actions, _, _ = self.greedy_actions(self.q_net, self.q_net.features(observation), generator)
+            generator, cem = th.Generator(device=self.device).manual_seed(self.cem_seed), self.greedy_cem
+        actions, _, _ = self.greedy_actions(self.q_net, self.q_net.features(observation), generator, cem)
         return actions
 
     def set_training_mode(self, mode: bool) -> None:
@@ -308,6 +333,7 @@ class QTOptPolicy(BasePolicy):
                 cem_elites=self.cem_elites,
                 cem_iterations=self.cem_iterations,
                 cem_seed=self.cem_seed,
+                greedy_cem=self.greedy_cem,
             )
         )
         return data
@@ -336,11 +362,12 @@ class CnnPolicy(QTOptPolicy):
         cem_elites: int = DEFAULT_NUM_ELITES,
         cem_iterations: int = DEFAULT_NUM_ITERATIONS,
         cem_seed: int = 0,
+        greedy_cem: Sequence[int] | None = None,
     ) -> None:
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
             features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,
-            cem_samples, cem_elites, cem_iterations, cem_seed,
+            cem_samples, cem_elites, cem_iterations, cem_seed, greedy_cem,
         )  # fmt: skip
 
 
@@ -365,11 +392,12 @@ class MultiInputPolicy(QTOptPolicy):
         cem_elites: int = DEFAULT_NUM_ELITES,
         cem_iterations: int = DEFAULT_NUM_ITERATIONS,
         cem_seed: int = 0,
+        greedy_cem: Sequence[int] | None = None,
     ) -> None:
         if features_extractor_class is None:
             features_extractor_class = PixelEncoder if has_image(observation_space) else CombinedExtractor
         super().__init__(
             observation_space, action_space, lr_schedule, net_arch, activation_fn, features_extractor_class,
             features_extractor_kwargs, normalize_images, optimizer_class, optimizer_kwargs, n_critics,
-            cem_samples, cem_elites, cem_iterations, cem_seed,
+            cem_samples, cem_elites, cem_iterations, cem_seed, greedy_cem,
         )  # fmt: skip

@@ -38,6 +38,7 @@ import argparse
 import json
 import pickle
 from pathlib import Path
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -52,6 +53,7 @@ from dgql_envs.wrappers import CURRICULUM_KWARGS
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
 from dgql_sb3.experiments.bingrasp_run import HELD_OUT_SEED_START
 from dgql_sb3.experiments.hyperparams import read_hyperparams
+from dgql_sb3.qtopt.policies import QTOptPolicy
 
 TERMINATE = np.array([0, 0, 0, 0, 1, 1], dtype=np.float32)
 LIFT_CLOSED = np.array([0, 0, 1, 0, 1, -1], dtype=np.float32)
@@ -188,7 +190,11 @@ def main(argv: list[str] | None = None) -> None:
         print("  by the object under the gripper at the start: starts, Q(greedy), success: greedy")
         _print_by_object(target_objects, [rows["Q(greedy)"], rows["success: greedy"]])
     cem_model = isinstance(model, QTOpt)
-    own = (model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations) if cem_model else None
+    policy = cast(QTOptPolicy, model.policy) if cem_model else None
+    own = None  # the CEM of the model's greedy actions: its greedy_cem, else the training CEM's
+    if policy is not None:
+        own = policy.greedy_cem or (policy.cem_samples, policy.cem_elites, policy.cem_iterations)
+        model_greedy_cem = policy.greedy_cem
     held_out_env: gym.Env | None = None
     if args.held_out > 0:
         plain_id = args.env_id.replace("Replay-v0", "-v0")
@@ -196,8 +202,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.vecnormalize is not None or statistics.is_file():
             held_out_env = NormalizedObservations(held_out_env, statistics)
     for setting in [own, *args.cem]:
-        if setting is not None:
-            model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = setting
+        if policy is not None:
+            policy.greedy_cem = setting  # greedy actions only
         if setting != own or setting in args.cem:
             successes = [greedy_success(model, env, 1000 + i) for i in range(args.episodes)]
             print(f"  success: greedy, CEM {setting} (model's {own})  {np.mean(successes):6.3f}")
@@ -221,8 +227,8 @@ def main(argv: list[str] | None = None) -> None:
                 failures = [seed for seed, success in zip(scenes, successes) if success < 1][: args.trace_failures]
                 for seed in failures:
                     print(f"  failed true start, scene {seed}: {trace_episode(model, held_out_env, seed)}")
-    if own is not None:
-        model.policy.cem_samples, model.policy.cem_elites, model.policy.cem_iterations = own
+    if policy is not None:
+        policy.greedy_cem = model_greedy_cem
     for i in range(args.trace):
         print(f"greedy episode from seed {1000 + i}: {trace_episode(model, env, 1000 + i)}")
 
