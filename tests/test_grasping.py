@@ -445,8 +445,10 @@ def test_bc_copycat_clones_with_the_gripper_command_kept_and_hidden(tmp_path: Pa
 
 
 # a curriculum (replay steps, stage), a demo buffer (offline); and a fresh clone of the demo-buffer job:
-# only the portable copy (no buffer) is there, so the buffer starts empty and the demos go in again
-@pytest.mark.parametrize(("method", "fresh_clone"), [("dgql", False), ("awac", False), ("awac", True)])
+# only the portable copy (no buffer) is there, so the buffer starts empty and the demos go in again; the
+# guide's job, from its portable copy, follows the clone its checkpoint holds instead of training another
+@pytest.mark.parametrize(("method", "fresh_clone"), [("dgql", False), ("awac", False), ("awac", True),
+                                                     ("guide", True)])  # fmt: skip
 def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, fresh_clone: bool, tmp_path: Path,
                                                           capsys) -> None:  # fmt: skip
     import os
@@ -476,6 +478,11 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, fresh_clo
     (copy,) = grasping.checkpoint.complete_checkpoints(portable)
     assert json.loads((copy / "state.json").read_text()) == saved and (copy / "model.zip").is_file()
     assert not (copy / "buffer.pkl").exists() and (checkpoints / copy.name / "buffer.pkl").is_file()
+    if method == "guide":  # the clone it follows, with the statistics it sees through
+        clone = tmp_path / "jobs" / ".guides" / f"{method}__demos100__seed0.zip"
+        assert (copy / "guide.zip").read_bytes() == clone.read_bytes()
+        assert (copy / "guide.vecnormalize.pkl").is_file()
+        clone.unlink()  # a fresh clone has none: the resumed job must take the portable copy's
     if fresh_clone:  # what a fresh clone of a commit with the portable copy has
         shutil.rmtree(checkpoints)
     # A dry run says where the job stands and what resuming there keeps.
@@ -489,15 +496,16 @@ def test_a_job_killed_mid_run_resumes_from_its_checkpoint(method: str, fresh_clo
     grasping.main(arguments)
     assert "1 jobs: 0 finished (skipped), 1 to run" in capsys.readouterr().out
     result = json.loads((tmp_path / "jobs" / f"{method}__demos100__seed0.json").read_text())
+    clone = {"clone": "from the checkpoint"} if method == "guide" else {}
     assert result["resumes"] == [{**{key: saved[key] for key in ("policy_steps", "env_steps", "cpu_s")},
-                                  "buffer": not fresh_clone}]  # fmt: skip
+                                  "buffer": not fresh_clone, **clone}]  # fmt: skip
     assert result["curve"][: len(saved["curve"])] == saved["curve"]  # the checks before the cut are kept
     assert len(result["curve"]) > len(saved["curve"])  # and the resumed job checks again
     assert [steps for steps, _success in result["curve"]] == sorted({s for s, _ in result["curve"]})
     assert result["env_steps"] == result["policy_steps"] + result["replay_steps"] + result["eval_steps"] >= budget
     assert result["policy_steps"] > saved["policy_steps"] and result["cpu_s"] >= saved["cpu_s"]
     assert result["replay_steps"] >= saved["replay_steps"] and result["eval_steps"] >= saved["eval_steps"]
-    if method == "dgql":
+    if method in ("dgql", "guide"):  # the guide's steps are counted as replayed steps
         assert saved["replay_steps"] > 0 and saved["history"]
         history_steps = [point[0] for point in result["stage_curve"]]
         assert history_steps == sorted(history_steps) and len(result["stage_curve"]) > len(saved["history"])

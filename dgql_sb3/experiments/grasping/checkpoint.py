@@ -6,7 +6,8 @@ under ``<out>/jobs/.checkpoints/<job>/<policy steps>/``:
 * ``model.zip``: weights, optimizers, the step count, and the curriculum's stage, best success and
   window (the :class:`~dgql_sb3.callbacks.CurriculumCallback` keeps them on the model);
 * ``vecnormalize.pkl`` where the entry normalizes; ``buffer.pkl``, the replay buffer (with the demo
-  part of a demo-mix buffer);
+  part of a demo-mix buffer); for the guide, its clone (``guide.zip``, ``guide.vecnormalize.pkl``),
+  which a resumed job loads instead of training it again;
 * ``state.json``, written last: what is not on the model (replayed and curriculum-evaluation steps,
   the true-start curve, the curriculum's history, CPU and wall time so far) and the job's identity
   (its preset and YAML entries), so a checkpoint of other settings is refused.
@@ -53,8 +54,11 @@ CHECKPOINT_EVERY = 50_000
 RESUME_SEED_STRIDE = 100_000
 
 
+#: The guide's clone in a guide job's checkpoints (its ``VecNormalize`` statistics beside it): a resumed job
+#: follows the same clone on any machine, without training it again.
+GUIDE_FILES = ("guide.zip", "guide.vecnormalize.pkl")
 #: Files of a checkpoint that its portable copy keeps (all but the replay buffer).
-PORTABLE_FILES = ("model.zip", "vecnormalize.pkl", "state.json")
+PORTABLE_FILES = ("model.zip", "vecnormalize.pkl", *GUIDE_FILES, "state.json")
 #: Resumed from a portable copy, a job's policy refills the empty buffer for this many times the entry's
 #: ``learning_starts`` policy steps (10,000 for the cpu preset's 1,000) before it trains again.
 REFILL_LEARNING_STARTS = 10
@@ -141,6 +145,7 @@ class JobCheckpoint:
     """The checkpoints of one job in ``folder``; ``identity`` is what a checkpoint must match to resume
     (but for the preset's suite fields: :func:`~dgql_sb3.experiments.grasping.presets.job_identity`).
 
+    ``extra_files`` (name: path) are copied into each checkpoint (the guide's clone, :data:`GUIDE_FILES`).
     ``on_save`` is called with each new checkpoint's folder once it is complete (a Ray task ships it
     to the driver with it: :func:`dgql_sb3.experiments.grasping.runners.run_ray`). With ``portable``,
     each checkpoint is also copied there without its buffer (:func:`write_portable_copy`), and
@@ -149,8 +154,10 @@ class JobCheckpoint:
     """
 
     def __init__(self, folder: Path, identity: dict[str, Any], on_save: Callable[[Path], None] | None = None,
-                 portable: Path | None = None) -> None:  # fmt: skip
+                 portable: Path | None = None, extra_files: Mapping[str, Path] | None = None) -> None:  # fmt: skip
         self.folder, self.on_save, self.portable = folder, on_save, portable
+        #: Files copied into every checkpoint under their names (:data:`GUIDE_FILES`: the guide's clone).
+        self.extra_files = dict(extra_files or {})
         self.identity = json.loads(json.dumps(identity, default=str))  # as it reads back from state.json
 
     def latest(self) -> tuple[Path, dict[str, Any]] | None:
@@ -174,6 +181,8 @@ class JobCheckpoint:
     def save(self, model: OffPolicyAlgorithm, state: dict[str, Any]) -> Path:
         """Model, statistics and buffer, then ``state.json``; older checkpoints are removed after it."""
         files: dict[str, Callable[[Path], Any]] = {"model.zip": model.save, "buffer.pkl": model.save_replay_buffer}
+        files.update({name: partial(shutil.copyfile, source) for name, source in self.extra_files.items()
+                      if source.is_file()})  # fmt: skip
         statistics = model.get_vec_normalize_env()
         if statistics is not None:
             files["vecnormalize.pkl"] = lambda tmp: statistics.save(str(tmp))

@@ -32,10 +32,12 @@ from dgql_sb3.evaluation import FINAL_EVAL_SEED_START, final_evaluation, true_st
 from dgql_sb3.experiments.bingrasp_run import build_callbacks, write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import (
     CHECKPOINT_EVERY,
+    GUIDE_FILES,
     RESUME_SEED_STRIDE,
     JobCheckpoint,
     RefillBuffer,
     checkpoint_folder,
+    newest_checkpoint,
     portable_folder,
 )
 from dgql_sb3.experiments.grasping.presets import (
@@ -220,13 +222,28 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     offline_steps = 0
     resumes: list[dict[str, Any]] = []
     algo_cls: type[OffPolicyAlgorithm]
+    # The guide's clone lives in these files for the job's curriculum envs to load; its checkpoints keep a copy.
+    guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
+    guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
+    clone_from = None  # a checkpoint holding the clone a cut-off guide job followed: it resumes with that one
+    if job.method == "guide" and checkpoint_every > 0:
+        found = newest_checkpoint(checkpoint_folder(out, job), portable_folder(out, job))
+        clone_from = found if found is not None and (found / GUIDE_FILES[0]).is_file() else None
     if job.method in ("bc", "guide"):
         entry = hyperparams(preset, "bc", preset.plain_id, folder)
-        bc = make_bc(entry, gym.make(preset.plain_id, **observation), demos, job.seed, preset.device,
-                     demo_env_id=preset.plain_id, demo_env_kwargs=observation)  # fmt: skip
-        bc_statistics = bc.get_vec_normalize_env()
         offline_steps = preset.offline_steps or int(entry["n_timesteps"]) * int(entry["gradient_steps"])
-        bc.pretrain(offline_steps)
+        if clone_from is None:
+            bc = make_bc(entry, gym.make(preset.plain_id, **observation), demos, job.seed, preset.device,
+                         demo_env_id=preset.plain_id, demo_env_kwargs=observation)  # fmt: skip
+            bc_statistics = bc.get_vec_normalize_env()
+            bc.pretrain(offline_steps)
+        else:  # the same clone on any machine, and not its offline steps again
+            guide_path.parent.mkdir(parents=True, exist_ok=True)
+            guide_statistics.unlink(missing_ok=True)
+            for name, target in zip(GUIDE_FILES, (guide_path, guide_statistics)):
+                if (clone_from / name).is_file():
+                    shutil.copyfile(clone_from / name, target)
+            bc, bc_statistics = BC.load(guide_path, device=preset.device), None
     if job.method == "bc":
         # The clone learns from the demos only: nothing of the env budget is spent.
         success, true_start_steps = true_start_success(bc, eval_env, seeds)  # type: ignore[arg-type]
@@ -239,18 +256,18 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
                 bc_statistics.save(str(out / "models" / f"{job.name}.vecnormalize.pkl"))
     else:
         if job.method == "guide":
-            guide_path = out / "jobs" / ".guides" / f"{job.name}.zip"
-            bc.save(guide_path)
-            guide_statistics = guide_path.with_suffix(".vecnormalize.pkl")
-            if bc_statistics is not None:  # the guide sees what the clone learnt from
-                bc_statistics.save(str(guide_statistics))
+            if clone_from is None:
+                bc.save(guide_path)
+                guide_statistics.unlink(missing_ok=True)
+                if bc_statistics is not None:  # the guide sees what the clone learnt from
+                    bc_statistics.save(str(guide_statistics))
             guided_entry = hyperparams(preset, "qtopt", GUIDED_ID, folder)  # the curriculum; the learner: plain
             entry = {**hyperparams(preset, "qtopt", preset.plain_id, folder), "callback": guided_entry["callback"]}
-            guide_policy: Any = bc if bc_statistics is None else NormalizedGuide(bc, guide_statistics)
+            guide_policy: Any = NormalizedGuide(bc, guide_statistics) if guide_statistics.is_file() else bc
             horizon = guide_horizon(guided_entry, demos, guide_policy, gym.make(preset.plain_id, **observation))
             env_kwargs: dict[str, Any] = {"env_id": preset.plain_id, "guide": str(guide_path),
                                           "guide_horizon": horizon["horizon"], **observation}  # fmt: skip
-            if bc_statistics is not None:
+            if guide_statistics.is_file():
                 env_kwargs["guide_normalization"] = str(guide_statistics)
             if "num_stages" in guided_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = guided_entry["env_kwargs"]["num_stages"]
@@ -272,12 +289,17 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         checkpoint = JobCheckpoint(checkpoint_folder(out, job), {
             "job": job.name, "preset": preset_record(preset), "hyperparams": job_hyperparams(job, preset, folder),
             "true_start_scenes": seeds,
-        }, on_save=on_checkpoint, portable=portable_folder(out, job))  # fmt: skip
+        }, on_save=on_checkpoint, portable=portable_folder(out, job),
+            extra_files=dict(zip(GUIDE_FILES, (guide_path, guide_statistics))) if job.method == "guide" else None,
+        )  # fmt: skip
         latest = checkpoint.latest() if checkpoint_every > 0 else None
         resumed = None if latest is None else latest[1]
         if latest is not None and resumed is not None:
-            resumes = [*resumed["resumes"], {**{key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")},
-                                             "buffer": (latest[0] / "buffer.pkl").is_file()}]  # fmt: skip
+            resume = {**{key: resumed[key] for key in ("policy_steps", "env_steps", "cpu_s")},
+                      "buffer": (latest[0] / "buffer.pkl").is_file()}  # fmt: skip
+            if job.method == "guide":  # older checkpoints hold no clone: the job trained its clone again
+                resume["clone"] = "from the checkpoint" if clone_from == latest[0] else "trained again"
+            resumes = [*resumed["resumes"], resume]
             cpu_start -= resumed["cpu_s"]  # CPU and wall time count over all the job's sittings
             start -= resumed["wall_s"]
         # A resumed job's envs and random streams start from new seeds: its training scenes do not repeat.
