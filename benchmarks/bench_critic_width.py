@@ -19,6 +19,7 @@ import argparse
 import os
 import platform
 import time
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -32,7 +33,7 @@ from dgql_sb3 import QTOpt  # noqa: E402
 WIDTHS = (64, 128, 256)
 WARM_UP = 300
 #: the learner keys of qtopt.yml's DGQL/BinGraspState-v0 entry (the buffer smaller: it never fills here)
-LEARNER = dict(learning_rate=3e-4, batch_size=64, gamma=0.97, tau=0.005, exploration_fraction=0.1,
+LEARNER: dict[str, Any] = dict(learning_rate=3e-4, batch_size=64, gamma=0.97, tau=0.005, exploration_fraction=0.1,
                exploration_initial_eps=0.5, exploration_final_eps=0.1, buffer_size=20_000)  # fmt: skip
 
 
