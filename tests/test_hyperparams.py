@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
 from dgql_sb3 import QTOpt
@@ -73,3 +74,31 @@ def test_qtopt_explores_around_its_greedy_action_with_the_noise():
     actions = plain.replay_buffer.actions[: plain.replay_buffer.pos, 0, 0]
     assert model.action_noise is not None and plain.action_noise is None
     assert not np.allclose(stored, actions)
+
+
+def test_a_lin_learning_rate_falls_linearly_over_learn_and_survives_save_load(tmp_path):
+    """rl_zoo3's ``lin_X``: the optimizer's rate is X x the progress remaining, saved and loaded with the model."""
+    entry = apply_overrides({"learning_rate": 0.001, "learning_starts": 0, "batch_size": 8},
+                            ["learning_rate=lin_0.002"])
+    model = QTOpt("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **model_kwargs(entry))
+    rates: list[tuple[int, float]] = []
+
+    class Rates(BaseCallback):
+        def _on_step(self) -> bool:
+            rates.append((self.num_timesteps, self.model.policy.optimizer.param_groups[0]["lr"]))
+            return True
+
+    model.learn(100, callback=Rates())
+    # The rate of the update before step t is set for the progress remaining after step t - 1.
+    for step, rate in rates[1:]:
+        assert rate == pytest.approx(0.002 * (1 - (step - 1) / 100), rel=1e-6)
+    model.save(tmp_path / "m.zip")
+    loaded = QTOpt.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.lr_schedule(0.25) == pytest.approx(0.0005)
+    assert model_kwargs({"learning_rate": 0.0003})["learning_rate"] == 0.0003  # numbers stay numbers
+
+
+@pytest.mark.parametrize("text", ["lin_", "lin_-1", "cos_0.001", "lin_abc", "lin_inf"])
+def test_a_bad_learning_rate_string_is_refused(text):
+    with pytest.raises(ValueError, match="learning_rate must be a number or 'lin_X'"):
+        model_kwargs({"learning_rate": text})

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
 
 from dgql_sb3.zoo import HYPERPARAMS_DIR
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.utils import LinearSchedule
 
 #: Keys of an rl_zoo3 entry that rl_zoo3 itself consumes: everything else goes to the algorithm.
 ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "callback", "env_wrapper", "normalize", "frame_stack")
@@ -74,6 +77,32 @@ def read_hyperparams(algo: str, env_id: str, folder: Path = HYPERPARAMS_DIR) -> 
     return entry
 
 
+def learning_rate_schedule(text: str) -> LinearSchedule:
+    """rl_zoo3's ``lin_X`` learning rate: ``X`` at the start, falling linearly to 0 at the end of ``learn``.
+
+    The fraction is SB3's progress over ``total_timesteps`` (policy steps; the grasping suite's
+    ``learn`` gets the whole env-step budget, so a job that spends part of it on replays and
+    evaluations stops above 0).
+
+    >>> learning_rate_schedule("lin_0.0003")(0.5)
+    0.00015
+
+    Raises:
+        ValueError: anything but ``lin_`` and a positive number.
+    """
+    prefix, _, value = text.partition("_")
+    try:
+        initial = float(value)
+    except ValueError:
+        initial = float("nan")
+    if prefix != "lin" or not initial > 0 or not np.isfinite(initial):
+        raise ValueError(f"learning_rate must be a number or 'lin_X' with X > 0 (rl_zoo3's linear schedule), "
+                         f"got {text!r}")
+    from stable_baselines3.common.utils import LinearSchedule
+
+    return LinearSchedule(start=initial, end=0.0, end_fraction=1.0)
+
+
 def model_kwargs(entry: dict[str, Any], drop: tuple[str, ...] = (), n_actions: int | None = None) -> dict[str, Any]:
     """The constructor kwargs of the algorithm in an entry: all but :data:`ZOO_KEYS` and ``drop``.
 
@@ -89,6 +118,8 @@ def model_kwargs(entry: dict[str, Any], drop: tuple[str, ...] = (), n_actions: i
         ValueError: an unknown ``noise_type``, a negative ``noise_std``, or noise without ``n_actions``.
     """
     kwargs = {key: value for key, value in entry.items() if key not in (*ZOO_KEYS, *NOISE_KEYS, *drop)}
+    if isinstance(kwargs.get("learning_rate"), str):
+        kwargs["learning_rate"] = learning_rate_schedule(kwargs["learning_rate"])
     noise_type = entry.get("noise_type")
     if noise_type is None:
         if "noise_std" in entry:
