@@ -482,6 +482,9 @@ class DemoLearnerMixin:
         """Offline training: ``gradient_steps`` updates on the replay buffer (before online data: the demos).
 
         Records under ``train/`` like online training (into a silent logger if ``learn`` has not set one).
+        A learning-rate *schedule* (rl_zoo3's ``lin_X``, any callable) runs over these updates: SB3's
+        progress remaining goes from 1 to ``1 / gradient_steps``, one update at a time (a constant rate:
+        all updates in one ``train`` call, as before).
         """
         if gradient_steps < 1:
             raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
@@ -494,5 +497,10 @@ class DemoLearnerMixin:
             # Not set_logger: that would stop a later learn() from setting up its own logger.
             self._logger = Logger(folder=None, output_formats=[])
         size = batch_size if batch_size is not None else self.batch_size  # type: ignore[attr-defined]
-        self.train(gradient_steps=gradient_steps, batch_size=size)  # type: ignore[attr-defined]
+        if not callable(self.learning_rate):  # type: ignore[attr-defined]
+            self.train(gradient_steps=gradient_steps, batch_size=size)  # type: ignore[attr-defined]
+            return self
+        for done in range(gradient_steps):
+            self._current_progress_remaining = 1.0 - done / gradient_steps
+            self.train(gradient_steps=1, batch_size=size)  # type: ignore[attr-defined]
         return self

@@ -163,3 +163,27 @@ def test_sign_dims_are_classified_and_predicted_at_the_bounds(tmp_path: Path) ->
     assert_same_predictions(model, loaded, transitions.observations)
     with pytest.raises(ValueError, match="sign_dims must be dimensions of a Box action space"):
         BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, policy_kwargs=dict(sign_dims=[0]))
+
+
+def test_a_learning_rate_schedule_runs_over_the_offline_updates() -> None:
+    """``lin_X`` in pretrain: the rate falls from X towards 0 over its updates; a constant rate stays put."""
+    from dgql_sb3.experiments.hyperparams import learning_rate_schedule
+
+    model = BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, seed=0,
+               learning_rate=learning_rate_schedule("lin_0.004"), policy_kwargs=dict(net_arch=[32]))  # fmt: skip
+    rates: list[float] = []
+    train = model.train
+
+    def recording_train(gradient_steps: int, batch_size: int = 64) -> None:
+        train(gradient_steps, batch_size)
+        rates.append(model.policy.optimizer.param_groups[0]["lr"])
+
+    model.train = recording_train  # type: ignore[method-assign]
+    model.pretrain(400)
+    assert len(rates) == 400
+    np.testing.assert_allclose(rates, 0.004 * (1 - np.arange(400) / 400), rtol=1e-6)
+    constant = BC("MlpPolicy", gym.make("DGQL/MazeGrid-v0"), demos=MAZE_DEMOS, seed=0, learning_rate=0.002)
+    constant.pretrain(50)
+    assert constant.policy.optimizer.param_groups[0]["lr"] == 0.002
+    transitions = demo_transitions(MAZE_DEMOS)  # and the decayed clone still learnt the demos
+    np.testing.assert_array_equal(model.predict(transitions.observations, deterministic=True)[0], transitions.actions)

@@ -267,6 +267,26 @@ def write_report(out: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def link_demo_set(condition: str, cache: Path, shared: Path) -> None:
+    """An unshipped demo set (``nearest20000``, ...) for a variant's jobs: the suite's copy in ``shared``.
+
+    Recorded there first if the suite has not (once, as the suite does), then hard-linked (copied where a
+    link cannot be made) into the variant's ``cache``, so the suite and every variant use one recording.
+    """
+    name = grasping.DEMO_FILES[condition]
+    if grasping.is_shipped(name) or (cache / name).is_file():
+        return
+    source = grasping.record_missing_demo_set(condition, shared)
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = cache / f".{name}.partial"
+    partial.unlink(missing_ok=True)
+    try:
+        partial.hardlink_to(source)
+    except OSError:
+        shutil.copyfile(source, partial)
+    partial.replace(cache / name)
+
+
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     args = parse_args(argv)
     preset = grasping.PRESETS["quick" if args.quick else args.preset]
@@ -303,6 +323,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             failed.append(job)
             print(f"{job.name} failed: {error!r}", file=sys.stderr, flush=True)
 
+    shared_cache = grasping.PRESET_OUT.get(preset.name, args.out) / "jobs" / ".demos"  # the suite's recordings
+    for condition in sorted({job.condition for job in todo}):
+        link_demo_set(condition, folder / "jobs" / ".demos", shared_cache)
     if todo:
         grasping.run_local(todo, preset, folder, args.workers, False, on_done, args.save_models,
                            folder=yaml_folder, scene_seeds=seeds, checkpoint_every=args.checkpoint_every)  # fmt: skip

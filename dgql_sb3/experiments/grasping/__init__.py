@@ -73,6 +73,7 @@ from dgql_sb3.experiments.grasping.presets import (
     METHOD_ENTRIES,
     METHODS,
     NEAREST_CONDITIONS,
+    PRESET_OUT,
     PRESETS,
     SUITE,
     Job,
@@ -103,7 +104,7 @@ from dgql_sb3.experiments.grasping.runners import exit_when_orphaned, run_local,
 
 __all__ = [
     "CHECKPOINT_EVERY", "CONDITIONS", "DEMO_FILES", "FIGURE5_METHODS", "GUIDED_ID", "HELD_OUT_SEED_START",
-    "HYPERPARAMS_DIR", "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "NEAREST_CONDITIONS", "PRESETS",
+    "HYPERPARAMS_DIR", "LAST_CHECKS", "METHODS", "METHOD_ENTRIES", "NEAREST_CONDITIONS", "PRESET_OUT", "PRESETS",
     "RESULT_VERSION", "RESUME_SEED_STRIDE", "RUN_KEYS", "SUITE", "Args", "Job", "JobCheckpoint", "JobRecorder",
     "Preset", "add_checkpoint_argument", "add_seed_arguments", "check_finished_job", "checked_seed_list",
     "checkpoint_folder", "cost_estimate", "demo_path", "demo_seeds", "entry_id", "exit_when_orphaned",
