@@ -54,6 +54,11 @@ def test_the_report_lists_every_variant_with_its_changes(tuned: Path) -> None:
     assert "(the YAML as it is)" in default and "| 1 |" in default
     assert all("| - |" in row for row in rows)  # BC has no curriculum
     assert "`learning_rate=0.002`" in norm and "| 2 |" in norm and "3 from 2,000,000" in norm
+    # The final evaluations (the last policy on the preset's final-evaluation scenes) come first.
+    evals = [json.loads(p.read_text())["final_eval"] for p in sorted(tuned.glob("bc/norm/jobs/*.json"))]
+    assert all(e["first_seed"] == grasping_tuning.VALIDATION_SEED_START for e in evals)
+    successes = [e["success"] for e in evals]
+    assert f"| {np.mean(successes):.3f} ± {np.std(successes):.3f} ({evals[0]['scenes']}) | 3 from" in norm
     # The method's budget over its variants: 2 variants, 3 jobs, 1 on >= 2 seeds, both at the preset's budget.
     (summary,) = [line for line in report.splitlines() if line.startswith("| **bc** |")]
     jobs = [json.loads(p.read_text()) for p in sorted(tuned.glob("bc/*/jobs/*.json"))]

@@ -231,8 +231,11 @@ def write_report(out: Path) -> list[dict[str, Any]]:
         if not runs:
             continue
         finals = [r["final_success"] for r in runs]
+        evals = [r["final_eval"] for r in runs if r.get("final_eval")]
         lasts = [float(np.mean([s for _steps, s in r["curve"][-grasping.LAST_CHECKS :]])) for r in runs]
         rows.append({**variant, "seeds": len(runs), "final": finals, "last": lasts,
+                     "final_eval": [e["success"] for e in evals] if len(evals) == len(runs) else None,
+                     "final_eval_scenes": min((e["scenes"] for e in evals), default=None),
                      "budget": runs[0]["preset"]["budget"], "scenes": runs[0].get("true_start_scenes"),
                      "cpu_s": float(np.mean([r.get("cpu_s", 0) for r in runs])),
                      "env_steps_total": int(sum(r["env_steps"] for r in runs)),
@@ -242,23 +245,28 @@ def write_report(out: Path) -> list[dict[str, Any]]:
     lines = [
         "# Tuning on validation scenes", "",
         "True-start success on validation scenes (seeds from 2,000,000: neither the held-out scenes the suite "
-        "reports nor demo scenes) at the end of each job, mean ± std over seeds, and the mean of the last "
-        f"{grasping.LAST_CHECKS} checks. Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
+        "reports nor demo scenes), mean ± std over seeds: each job's final evaluation (its last policy on >= 200 "
+        "scenes, the number to compare variants by), its last check and the mean of its last "
+        f"{grasping.LAST_CHECKS} checks (on the checks' fewer scenes). "
+        "Built by `python -m dgql_sb3.experiments.grasping_tuning --report-only`; "
         "each variant's YAML is in `<method>/<variant>/hyperparams/`. (DGQL's own tuning ran before this tool, "
         "with `bingrasp_run`: docs/grasping/README.md, \"Tuning budget\".)", "",
         *budget_summary(rows), "",
         "## Every variant", "",
-        "| method | variant | changes | condition | seeds | preset budget (env steps) | scenes | success | "
-        f"last {grasping.LAST_CHECKS} checks | curriculum: stage at the end, lowest, mean stage success | CPU-s/job |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | variant | changes | condition | seeds | preset budget (env steps) | final evaluation (scenes) | "
+        f"checks' scenes | last check | last {grasping.LAST_CHECKS} checks | curriculum: stage at the end, lowest, "
+        "mean stage success | CPU-s/job |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for row in rows:
         items = [*(f"observation {item}" for item in row.get("observation", [])), *row["set"]]
         changes = ", ".join(f"`{item}`" for item in items) or "(the YAML as it is)"
         scenes = "-" if row["scenes"] is None else f"{row['scenes'][1]} from {row['scenes'][0]:,}"
+        final_eval = "-" if row["final_eval"] is None else (
+            f"{np.mean(row['final_eval']):.3f} ± {np.std(row['final_eval']):.3f} ({row['final_eval_scenes']})")
         lines.append(
             f"| {row['method']} | {row['variant']} | {changes} | {row['condition']} | {row['seeds']} | "
-            f"{row['budget']:,} | {scenes} | {np.mean(row['final']):.2f} ± {np.std(row['final']):.2f} | "
+            f"{row['budget']:,} | {final_eval} | {scenes} | {np.mean(row['final']):.2f} ± {np.std(row['final']):.2f} | "
             f"{np.mean(row['last']):.2f} ± {np.std(row['last']):.2f} | "
             f"{'; '.join(row['curriculum']) or '-'} | {row['cpu_s']:,.0f} |"
         )
