@@ -38,6 +38,7 @@ from dgql_envs.demos import DemoMismatchError, DemoSet, load_demos
 from dgql_envs.replay import finite_number
 from dgql_envs.shipped import resolve_demo_path
 from dgql_envs.wrappers import DemoSource, PrefixStep, observation_at, reset_to_start
+from dgql_sb3 import demo_cache
 from dgql_sb3.pixel_buffer import PixelReplayBuffer
 
 
@@ -89,6 +90,9 @@ def demo_transitions(
             ``env_id`` is ``None`` and the id's defaults otherwise.
         reward_tolerance: largest allowed difference between recorded and replayed rewards.
 
+    With a cache folder set (``DGQL_DEMO_CACHE``, or :func:`dgql_sb3.demo_cache.transitions_cache`), a replay
+    that passed its checks is stored there and the same replay later is loaded instead (:mod:`dgql_sb3.demo_cache`).
+
     Raises:
         DemoMismatchError: the replay does not reproduce a demo: different rewards, a different
             success, or an episode that ends before the demo does.
@@ -98,6 +102,20 @@ def demo_transitions(
         env_id, kwargs = demo_set.env_id, dict(demo_set.env_kwargs if env_kwargs is None else env_kwargs)
     else:
         kwargs = dict(env_kwargs or {})
+    folder = demo_cache.cache_folder()
+    if folder is None:
+        return _replayed(demo_set, env_id, kwargs, reward_tolerance)
+    key = demo_cache.cache_key(demo_set, env_id, kwargs, reward_tolerance)
+    cached = demo_cache.load_cached(folder, key)
+    if cached is not None:
+        return DemoTransitions(**cached)
+    transitions = _replayed(demo_set, env_id, kwargs, reward_tolerance)
+    demo_cache.store(folder, key, {name: getattr(transitions, name) for name in demo_cache.FIELDS})
+    return transitions
+
+
+def _replayed(demo_set: DemoSet, env_id: str, kwargs: dict[str, Any], reward_tolerance: float) -> DemoTransitions:
+    """:func:`demo_transitions` without the cache: every demo through ``env_id(**kwargs)``, checked."""
     spec = dataclasses.replace(gym.spec(env_id), max_episode_steps=None)
     env = gym.make(spec, **kwargs)
     demo_set.check_compatible(None, env.action_space, dynamics_version=getattr(env.unwrapped, "dynamics_version", None))

@@ -9,8 +9,8 @@ import pytest
 import dgql_envs
 import dgql_sb3
 
-#: Modules that import robosuite when imported.
-ROBOT_MODULES = ("dgql_envs.bingrasp.",)
+#: Modules that import robosuite when imported (the probes import BinGrasp's modules).
+ROBOT_MODULES = ("dgql_envs.bingrasp.", "dgql_sb3.experiments.probes.")
 
 
 def _modules() -> list:

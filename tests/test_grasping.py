@@ -27,6 +27,7 @@ RAY_JOBS = ("--methods", "dgql", "cql", "bc", "--conditions", "demos100")
 def _comparable(path: Path) -> dict:
     result = json.loads(path.read_text())
     result.pop("wall_s"), result.pop("cpu_s")
+    result.pop("demo_cache", None)  # which job of a run replays a set first (and stores it) is the pool's order
     return result
 
 
@@ -115,6 +116,23 @@ def test_every_job_of_the_suite_writes_its_file_and_the_report(suite: Path) -> N
         assert row in report
     assert "not reached" in report  # no method grasps with a 400-step budget and an 8-unit net
     assert (suite / "grasping.png").stat().st_size > 20_000
+
+
+def test_jobs_replay_a_demo_set_once_and_a_loaded_set_trains_the_same(suite: Path, tmp_path: Path,
+                                                                        monkeypatch) -> None:  # fmt: skip
+    records = {path.stem: json.loads(path.read_text()) for path in (suite / "jobs").glob("*.json")}
+    used = [record["demo_cache"] for record in records.values() if "demo_cache" in record]
+    assert {record["method"] for name, record in records.items() if "demo_cache" in record} <= {"bc", "awac",
+                                                                                                 "cql", "guide"}
+    stored = list((suite / "jobs" / ".demos" / "transitions").glob("*.npz"))
+    assert stored and sum(use["stored"] for use in used) >= len(stored)  # two workers may both store a set
+    assert sum(use["loaded"] for use in used) >= 1
+    # A job that replays (no cache) ends where the suite's job, replayed or loaded, ended.
+    monkeypatch.setenv("DGQL_DEMO_CACHE", "off")
+    job = grasping.Job("bc", "demos100", 0)
+    replayed = grasping.run_job(job, QUICK, tmp_path)
+    assert "demo_cache" not in replayed and not (tmp_path / "jobs" / ".demos" / "transitions").exists()
+    assert _comparable(tmp_path / "jobs" / f"{job.name}.json") == _comparable(suite / "jobs" / f"{job.name}.json")
 
 
 def test_grasping_json_has_the_issue_schema(suite: Path) -> None:

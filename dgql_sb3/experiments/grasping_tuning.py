@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -43,6 +44,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dgql_sb3.demo_cache import ENV_VARIABLE
 from dgql_sb3.experiments import grasping
 from dgql_sb3.experiments.bingrasp_run import write_json_atomically
 from dgql_sb3.experiments.hyperparams import HYPERPARAMS_DIR, apply_overrides
@@ -332,11 +334,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             print(f"{job.name} failed: {error!r}", file=sys.stderr, flush=True)
 
     shared_cache = grasping.PRESET_OUT.get(preset.name, args.out) / "jobs" / ".demos"  # the suite's recordings
+    # The suite's replayed demos too, unless DGQL_DEMO_CACHE says where (or "off").
+    demo_cache = None if ENV_VARIABLE in os.environ else shared_cache / "transitions"
     for condition in sorted({job.condition for job in todo}):
         link_demo_set(condition, folder / "jobs" / ".demos", shared_cache)
     if todo:
         grasping.run_local(todo, preset, folder, args.workers, False, on_done, args.save_models,
-                           folder=yaml_folder, scene_seeds=seeds, checkpoint_every=args.checkpoint_every)  # fmt: skip
+                           folder=yaml_folder, scene_seeds=seeds, checkpoint_every=args.checkpoint_every,
+                           demo_cache=demo_cache)  # fmt: skip
     rows = write_report(args.out)
     print(f"wrote {args.out / 'tuning.md'} ({len(rows)} variants)")
     if failed:

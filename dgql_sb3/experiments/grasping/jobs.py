@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ import dgql_envs
 from dgql_envs.guide import NormalizedGuide, guide_horizon_run
 from dgql_sb3 import AWAC, BC, CQLQTOpt, QTOpt
 from dgql_sb3.callbacks import CurriculumCallback, CurriculumRecord
+from dgql_sb3.demo_cache import ENV_VARIABLE, CacheUse, cache_folder, transitions_cache
 from dgql_sb3.evaluation import FINAL_EVAL_SEED_START, final_evaluation, true_start_success
 from dgql_sb3.experiments.bingrasp_run import build_callbacks, write_json_atomically
 from dgql_sb3.experiments.grasping.checkpoint import (
@@ -193,7 +195,8 @@ def guide_horizon(guided_entry: dict[str, Any], demos: Path, guide: Any, env: gy
 def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None, save_models: bool = False,
             folder: Path = HYPERPARAMS_DIR, scene_seeds: list[int] | None = None,
             checkpoint_every: int = CHECKPOINT_EVERY,
-            on_checkpoint: Callable[[Path], None] | None = None) -> dict[str, Any]:  # fmt: skip
+            on_checkpoint: Callable[[Path], None] | None = None,
+            demo_cache: Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one (method, condition, seed), write its result file and return the result.
 
     The job ends with a final evaluation of its last policy on ``preset.final_eval_scenes`` held-out
@@ -209,7 +212,21 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     when run again after it was cut off, resumes from the newest one, else from the newest portable
     copy (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
     ``on_checkpoint`` is called with each checkpoint's folder once it is written.
+
+    The demos' replayed transitions are cached (:mod:`dgql_sb3.demo_cache`) in ``demo_cache``, by default
+    ``$DGQL_DEMO_CACHE`` where it is set (``off``: no cache), else ``out/jobs/.demos/transitions/``.
     """
+    if demo_cache is None:
+        demo_cache = out / "jobs" / ".demos" / "transitions" if ENV_VARIABLE not in os.environ else cache_folder()
+    with transitions_cache(demo_cache) as cache_use:
+        return _run_job(job, preset, out, bar_position, save_models, folder, scene_seeds, checkpoint_every,
+                        on_checkpoint, cache_use)  # fmt: skip
+
+
+def _run_job(job: Job, preset: Preset, out: Path, bar_position: int | None, save_models: bool, folder: Path,
+             scene_seeds: list[int] | None, checkpoint_every: int,
+             on_checkpoint: Callable[[Path], None] | None, cache_use: CacheUse) -> dict[str, Any]:  # fmt: skip
+    """:func:`run_job` within its demo cache."""
     th.set_num_threads(1)
     start, cpu_start = time.perf_counter(), time.process_time()
     seeds = held_out_seeds(preset) if scene_seeds is None else list(scene_seeds)
@@ -379,6 +396,8 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
         result["prefix_steps_stored"] = curriculum.prefix_steps_stored
     if resumes:  # [{policy_steps, env_steps, cpu_s}] of each checkpoint the job resumed from
         result["resumes"] = resumes
+    if cache_use.loaded or cache_use.stored:  # cpu_s without the demos' replay where they were loaded
+        result["demo_cache"] = cache_use.record()
     write_json_atomically(out / "jobs" / f"{job.name}.json", result)
     if job.method != "bc":
         checkpoint.remove()
