@@ -232,3 +232,17 @@ def test_an_observation_variant_changes_what_every_method_sees() -> None:
         for algo in ("bc", "awac", "cql_qtopt"):
             entry = yaml.safe_load((folder / f"{algo}.yml").read_text())[pixels.plain_id]
             assert entry["env_kwargs"]["proprioception"] is True
+
+
+def test_a_dgql_variant_with_a_demo_ratio_trains_on_the_demos_too(tmp_path: Path) -> None:
+    from dgql_sb3 import CQLQTOpt
+
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "dgql", "--variant", "demo-mix",
+                          "--set", "demo_ratio=0.5", "--scenes", "2", "--save-models"])  # fmt: skip
+    folder = tmp_path / "dgql" / "demo-mix"
+    result = json.loads((folder / "jobs" / "dgql__demos100__seed0.json").read_text())
+    assert result["hyperparams"][f"qtopt.yml {QUICK.replay_id}"]["demo_ratio"] == 0.5
+    assert result["replay_steps"] > 0  # still the curriculum's replays
+    assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
+    model = CQLQTOpt.load(folder / "models" / "dgql__demos100__seed0.zip", device="cpu")
+    assert model.cql_alpha == 0.0 and model.demo_ratio == 0.5

@@ -295,6 +295,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     def extra_loss(
         self, data: ReplayBufferSamples, features: th.Tensor, current_q: th.Tensor
     ) -> tuple[th.Tensor, dict[str, float]]:
+        if self.cql_alpha == 0.0:  # plain QT-Opt on the demos and online data: no penalty to estimate
+            return th.zeros((), device=features.device), {}
         batch = features.shape[0]
         sampled = th.rand((batch, self.cql_samples, self.q_net.action_dim), device=features.device) * 2 - 1
         if self.cql_greedy:

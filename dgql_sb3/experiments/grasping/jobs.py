@@ -213,6 +213,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     copy (:mod:`dgql_sb3.experiments.grasping.checkpoint`; ``"resumes"`` in the result).
     ``on_checkpoint`` is called with each checkpoint's folder once it is written.
 
+    A DGQL entry with ``demo_ratio`` trains :class:`~dgql_sb3.CQLQTOpt` (``cql_alpha`` 0 unless the entry sets
+    it: plain QT-Opt) on the curriculum env with that share of each batch from the demos' transitions.
+
     The demos' replayed transitions are cached (:mod:`dgql_sb3.demo_cache`) in ``demo_cache``, by default
     ``$DGQL_DEMO_CACHE`` where it is set (``off``: no cache), else ``out/jobs/.demos/transitions/``.
     """
@@ -293,6 +296,12 @@ def _run_job(job: Job, preset: Preset, out: Path, bar_position: int | None, save
             entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id, folder)
             env_id, env_kwargs = preset.replay_id, {**entry.get("env_kwargs", {}), "demos": str(demos)}
             algo_cls = QTOpt if job.method == "dgql" else SAC
+            if job.method == "dgql" and "demo_ratio" in entry:
+                # DGQL with the demos' transitions in its buffer too (RLPD's mix; the paper's DGQL only replays
+                # them): CQL-QT-Opt's demo buffer, its penalty off unless the entry sets cql_alpha.
+                entry = {"cql_alpha": 0.0, **entry, "demos": str(demos), "demo_env_id": preset.plain_id,
+                         "demo_env_kwargs": observation}  # fmt: skip
+                algo_cls = CQLQTOpt
         else:
             algo = {"qtopt": "qtopt", "cql": "cql_qtopt", "awac": "awac"}[job.method]
             entry = hyperparams(preset, algo, preset.plain_id, folder)
