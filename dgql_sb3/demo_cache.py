@@ -202,6 +202,7 @@ def store(folder: Path, key: str, fields: Mapping[str, Any]) -> Path:
             np.savez(handle, meta=np.array(json.dumps(meta)), **arrays)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp_name, 0o644)  # mkstemp creates 0600; a cache is shared like the demo sets
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
