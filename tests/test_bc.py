@@ -187,3 +187,34 @@ def test_a_learning_rate_schedule_runs_over_the_offline_updates() -> None:
     assert constant.policy.optimizer.param_groups[0]["lr"] == 0.002
     transitions = demo_transitions(MAZE_DEMOS)  # and the decayed clone still learnt the demos
     np.testing.assert_array_equal(model.predict(transitions.observations, deterministic=True)[0], transitions.actions)
+
+
+def test_ema_acts_with_the_averaged_weights_and_leaves_training_as_it_was(tmp_path: Path) -> None:
+    demos = controller_demos(gain=4.0, num_demos=20)
+    kwargs = dict(demos=demos, seed=0, policy_kwargs=dict(net_arch=[32, 32]))
+    plain = BC("MlpPolicy", gym.make(ENV_ID), **kwargs).pretrain(300)
+    averaged = BC("MlpPolicy", gym.make(ENV_ID), ema=0.99, **kwargs)
+    assert averaged.ema_policy is not None
+    expected = [p.detach().clone() for p in averaged.policy.parameters()]
+    for n in range(300):  # the recursion by hand, one update at a time
+        averaged.pretrain(1)
+        decay = min(0.99, (1 + n) / (10 + n))
+        expected = [decay * e + (1 - decay) * p.detach() for e, p in zip(expected, averaged.policy.parameters())]
+    for trained, reference in zip(averaged.policy.parameters(), plain.policy.parameters()):
+        np.testing.assert_array_equal(trained.detach().numpy(), reference.detach().numpy())  # training unchanged
+    for got, want in zip(averaged.ema_policy.parameters(), expected):
+        np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-5, atol=1e-6)
+    transitions = demo_transitions(demos)
+    acted, _ = averaged.predict(transitions.observations, deterministic=True)
+    by_ema, _ = averaged.ema_policy.predict(transitions.observations, deterministic=True)
+    by_trained, _ = averaged.policy.predict(transitions.observations, deterministic=True)
+    np.testing.assert_array_equal(acted, by_ema)
+    assert not np.array_equal(acted, by_trained)
+    assert np.mean(np.abs(acted - transitions.actions)) < 0.15  # the average is a clone too
+    averaged.save(tmp_path / "bc")
+    loaded = BC.load(tmp_path / "bc")
+    assert loaded.ema == 0.99 and loaded.ema_updates == 300
+    assert_same_predictions(averaged, loaded, transitions.observations)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=r"ema .* must be in \[0, 1\)"):
+            BC("MlpPolicy", gym.make(ENV_ID), ema=bad, **kwargs)

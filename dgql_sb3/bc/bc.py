@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import warnings
 from typing import Any, ClassVar, Literal, TypeVar
@@ -63,6 +64,12 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
     are (label them with :func:`with_expert_labels`). For actions read by sign (BinGrasp's grip and
     terminate) the policy can classify instead of regress: ``policy_kwargs=dict(sign_dims=[4, 5])``.
 
+    **Weight averaging.** With ``ema=0.999`` BC also keeps an exponential moving average of the
+    policy's weights (Polyak averaging; the decay warms up as ``min(ema, (1 + n) / (10 + n))`` after
+    ``n`` updates, so short runs are not stuck near the initial weights) and acts with it:
+    :meth:`predict` (rollouts, evaluations, the guide) uses :attr:`ema_policy`, while the updates
+    train :attr:`policy` exactly as without it. Both are saved with the model.
+
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a :class:`BCPolicy` subclass.
         env: the env (or its id), used for the spaces and for monitoring rollouts.
@@ -79,6 +86,8 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
         augmentation_pad: image observations only: DrQ's random shifts by up to this many pixels on
             every sampled frame (:func:`~dgql_sb3.qtopt.encoders.shifted_samples`, as QT-Opt's and
             AWAC's); 0 (default) turns it off. Acting never shifts.
+        ema: decay of the moving average of the weights that acts (``0`` (default): none, the trained
+            weights act); in ``[0, 1)``.
         stats_window_size: episodes averaged in the rollout logs.
         tensorboard_log: tensorboard folder (``None``: none).
         policy_kwargs: kwargs of the policy (``net_arch``, ...).
@@ -108,6 +117,7 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
         demo_env_kwargs: dict[str, Any] | None = None,
         labels: Labels = "expert",
         augmentation_pad: int = 0,
+        ema: float = 0.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -137,6 +147,9 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
         )
         if labels not in ("expert", "executed"):
             raise ValueError(f"labels must be 'expert' or 'executed', got {labels!r}")
+        if not 0.0 <= ema < 1.0:
+            raise ValueError(f"ema (the weights' moving-average decay) must be in [0, 1), got {ema!r}")
+        self.ema = float(ema)
         self.demos = demos
         self.labels = labels
         self._init_augmentation(augmentation_pad, env)
@@ -149,6 +162,32 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
         super()._setup_model()
         self._setup_augmentation()
         self._demos_added = False
+        self.ema_policy: BCPolicy | None = None
+        if self.ema > 0.0:
+            self.ema_policy = copy.deepcopy(self.policy)
+            self.ema_policy.optimizer = None  # type: ignore[assignment]  # never trained: no optimizer state
+            self.ema_policy.requires_grad_(False)
+            self.ema_policy.set_training_mode(False)
+            self.ema_updates = getattr(self, "ema_updates", 0)  # kept by load (set before _setup_model)
+
+    def _update_ema(self) -> None:
+        assert self.ema_policy is not None
+        decay = min(self.ema, (1.0 + self.ema_updates) / (10.0 + self.ema_updates))
+        with th.no_grad():
+            for averaged, trained in zip(self.ema_policy.parameters(), self.policy.parameters(), strict=True):
+                averaged.lerp_(trained, 1.0 - decay)
+        self.ema_updates += 1
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """The action of :attr:`ema_policy` (the averaged weights) where ``ema`` is on, else of :attr:`policy`."""
+        acting = self.policy if self.ema_policy is None else self.ema_policy
+        return acting.predict(observation, state, episode_start, deterministic)
 
     def _add_demos_once(self) -> None:
         if self._demos_added:
@@ -205,6 +244,8 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
             self.policy.optimizer.zero_grad()
             loss.backward()
             self.policy.optimizer.step()
+            if self.ema_policy is not None:
+                self._update_ema()
             losses.append(loss.item())
             if self.policy.discrete:
                 with th.no_grad():
@@ -235,7 +276,7 @@ class BC(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "num_demo_transitions", "augment"]
+        return [*super()._excluded_save_params(), "num_demo_transitions", "augment", "ema_policy"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.optimizer"], []
+        return ["policy", "policy.optimizer", *(["ema_policy"] if self.ema_policy is not None else [])], []
