@@ -46,10 +46,11 @@ SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("nearest20000", FIGURE5_METHODS),
 )
 #: The pixel suite (issue 41): does DGQL learn from the camera? DGQL first, then QT-Opt, AWAC and BC at
-#: 100 demos; DGQL at 1,000 demos.
+#: 100 demos; DGQL at 1,000 demos; BC from the frame at 2,000 nearest-object demos (state BC there: 0.94).
 PIXEL_SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("demos100", ("dgql", "qtopt", "awac", "bc")),
     ("demos1000", ("dgql",)),
+    ("nearest2000", ("bc",)),
 )
 #: Scripted-expert demo sets from scene seeds 0, 1, 2, ...: each is a prefix of the larger ones of its expert.
 DEMO_FILES = {"demos100": "bingrasp_100.npz", "demos1000": "bingrasp_1000.npz", "scenes100": "bingrasp_100.npz",
@@ -94,7 +95,7 @@ PRESETS = {
     # hyperparams/*.yml, DGQL, QT-Opt, AWAC and BC at 100 demos, DGQL at 1,000; device "auto" (a GPU if any).
     "pixels": Preset("pixels", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=400_000,
                      true_start_every=10_000, true_start_episodes=20, device="auto",
-                     conditions=("demos100", "demos1000"), suite=PIXEL_SUITE),
+                     conditions=("demos100", "demos1000", "nearest2000"), suite=PIXEL_SUITE),
     # Images and CNN heads, the paper's scale, for a GPU or a cluster.
     "paper": Preset("paper", "DGQL/BinGrasp-v0", "DGQL/BinGraspReplay-v0", budget=500_000,
                     true_start_every=20_000, true_start_episodes=50, device="auto", conditions=CONDITIONS),
