@@ -383,6 +383,10 @@ class DemoReplayCurriculum(CurriculumStages):
         env_kwargs: the env's constructor kwargs, checked against the set's recorded ones.
         ignored_kwargs: constructor kwargs that do not change dynamics (skipped in that check).
 
+    ``demos``, ``demo_env_id`` and ``demo_env_kwargs`` (the last two: ``env_id`` and ``env_kwargs``) say
+    which demos this env replays and where they replay exactly in its observation, without the
+    curriculum: :class:`~dgql_sb3.qtopt.QTOpt` with ``demo_ratio`` and no ``demos`` reads them.
+
     Example:
         >>> import gymnasium as gym, dgql_envs
         >>> env = gym.make("DGQL/LineGrid-v0", demos="demos/linegrid.npz", curriculum_stage=5)
@@ -416,6 +420,10 @@ class DemoReplayCurriculum(CurriculumStages):
             )
         self.settings = settings
         self.demos = load_demos(resolve_demo_path(demos))
+        # Where the demos replay exactly in this env's observation (no curriculum): a learner that also
+        # keeps the demos' transitions (QT-Opt's demo_ratio) replays them there.
+        self.demo_env_id = env_id
+        self.demo_env_kwargs = None if env_kwargs is None else dict(env_kwargs)
         self.demos.check_compatible(
             env_id, env.action_space, env_kwargs, ignored_kwargs, getattr(env.unwrapped, "dynamics_version", None)
         )

@@ -462,13 +462,19 @@ class DemoLearnerMixin:
     num_demo_transitions: int = 0
     _demos_added: bool = False
 
+    def _demo_source(self) -> tuple[DemoSource | DemoTransitions | None, str | None, dict[str, Any] | None]:
+        """The demos to add and where to replay them: ``self.demos``, ``self.demo_env_id``, ``self.demo_env_kwargs``."""
+        return self.demos, self.demo_env_id, self.demo_env_kwargs
+
     def _add_demos_once(self) -> None:
-        if self._demos_added or self.demos is None:
+        if self._demos_added:
+            return
+        demos, env_id, env_kwargs = self._demo_source()
+        if demos is None:
             return
         assert self.replay_buffer is not None
         transitions = (
-            self.demos if isinstance(self.demos, DemoTransitions)
-            else demo_transitions(self.demos, self.demo_env_id, self.demo_env_kwargs)
+            demos if isinstance(demos, DemoTransitions) else demo_transitions(demos, env_id, env_kwargs)
         )  # fmt: skip
         self._count_in_normalizer(transitions)
         self.num_demo_transitions = add_demos_to_buffer(self.replay_buffer, transitions)
@@ -506,7 +512,7 @@ class DemoLearnerMixin:
         """
         if gradient_steps < 1:
             raise ValueError(f"gradient_steps must be >= 1, got {gradient_steps}")
-        if self.demos is None and (self.replay_buffer is None or self.replay_buffer.size() == 0):
+        if self._demo_source()[0] is None and (self.replay_buffer is None or self.replay_buffer.size() == 0):
             raise ValueError(
                 "pretrain needs demos=... (or a filled replay buffer): there is nothing to learn from"
             )

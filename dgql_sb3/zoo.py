@@ -16,8 +16,10 @@ asks for another stage: a model trained with DGQL is watched on the task as it i
 goal where the curriculum began.
 
 A YAML asks for a :class:`~dgql_sb3.buffers.DemoMixReplayBuffer` with the algorithms' typed
-``demo_ratio: 0.5`` (CQL, AWAC); the zoo entry sets no attribute on rl_zoo3's modules (rl_zoo3
-evaluates a ``replay_buffer_class`` string in its own namespace, which does not know dgql).
+``demo_ratio: 0.5`` (CQL, AWAC, QT-Opt; in a DGQL entry, QT-Opt on a ``...Replay-v0`` id, the demos
+are the curriculum's own, so ``--env-kwargs demos:...`` changes both); the zoo entry sets no attribute
+on rl_zoo3's modules (rl_zoo3 evaluates a ``replay_buffer_class`` string in its own namespace, which
+does not know dgql).
 """
 
 from __future__ import annotations

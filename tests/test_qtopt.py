@@ -191,3 +191,34 @@ def test_greedy_cem_searches_greedy_actions_only_and_is_saved(tmp_path: Path) ->
         loaded.policy.greedy_cem = (256, 16)
     with pytest.raises(ValueError, match="num_iterations"):
         _point_qtopt(policy_kwargs=dict(**TINY, greedy_cem=(16, 4, 0)))
+
+
+def test_demo_ratio_alone_mixes_in_the_curriculum_envs_own_demos() -> None:
+    """``QTOpt(demo_ratio=...)`` on a replay env keeps that env's demos, replayed in its observation."""
+    from dgql_envs import ReplaySettings
+    from dgql_envs.wrappers import make_replay_env
+    from dgql_sb3.buffers import DemoMixReplayBuffer, demo_transitions
+    from tests.point_reach import controller_demos
+
+    demos = controller_demos(gain=4.0, num_demos=3)
+    env = make_replay_env(ENV_ID, demos, ReplaySettings(curriculum_stage=2, num_stages=5))
+    model = QTOpt("MlpPolicy", env, demo_ratio=0.25, learning_starts=20, batch_size=8, policy_kwargs=TINY, seed=0)
+    assert isinstance(model.replay_buffer, DemoMixReplayBuffer) and model.replay_buffer.demo_ratio == 0.25
+    model.learn(40)
+    expected = demo_transitions(demos, ENV_ID)
+    assert model.num_demo_transitions == len(expected.actions) == 30
+    demo_part = model.replay_buffer.demo_buffer
+    assert demo_part is not None
+    np.testing.assert_allclose(demo_part.actions[:30, 0], expected.actions, atol=1e-6)  # stored as float32
+    np.testing.assert_allclose(demo_part.observations[:30, 0], expected.observations, atol=1e-6)
+    # The mix: a quarter of every batch from the demo part.
+    batch = model.replay_buffer.sample(8)
+    demo_rows = {tuple(row) for row in expected.observations.round(6)}
+    from_demos = sum(tuple(row) in demo_rows for row in batch.observations.numpy().round(6))
+    assert from_demos >= 2
+
+
+def test_demo_ratio_without_demos_on_a_plain_env_says_what_is_missing() -> None:
+    model = QTOpt("MlpPolicy", gym.make(ENV_ID), demo_ratio=0.5, learning_starts=10, policy_kwargs=TINY)
+    with pytest.raises(ValueError, match="this env has none; pass demos="):
+        model.learn(20)

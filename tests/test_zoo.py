@@ -221,3 +221,27 @@ def test_train_env_kwargs_add_to_the_entrys_and_override_them_key_by_key(tmp_pat
     assert zoo._with_entry_env_kwargs(args[:4] + args[6:]) == args[:4] + args[6:]
     other = ["--algo", "qtopt", "--env", "F-v0", "--env-kwargs", "a:1", "-conf", str(config)]
     assert zoo._with_entry_env_kwargs(other) == other
+
+
+@pytest.mark.robot
+def test_a_dgql_entry_with_a_demo_ratio_mixes_in_its_curriculums_demos_in_the_zoo(tmp_path: Path) -> None:
+    """``demo_ratio: 0.5`` alone in a DGQL entry: QT-Opt keeps the replay env's own demos (here a 20-demo set)."""
+    import dataclasses
+
+    import yaml
+
+    from dgql_envs import load_demos
+
+    entry = yaml.safe_load((REPO / "hyperparams" / "qtopt.yml").read_text())["DGQL/BinGraspStateReplay-v0"]
+    config = tmp_path / "dgql.yml"
+    config.write_text(yaml.safe_dump({"DGQL/BinGraspStateReplay-v0": {
+        **entry, "demo_ratio": 0.5, "n_timesteps": 120, "learning_starts": 60, "batch_size": 8}}))  # fmt: skip
+    demos = load_demos(REPO / "demos" / "bingrasp_100.npz")
+    small = tmp_path / "twenty.npz"
+    dataclasses.replace(demos, demos=demos.demos[:20]).save(small)
+    result = _train(tmp_path, "--algo", "qtopt", "--env", "DGQL/BinGraspStateReplay-v0", "-conf", str(config),
+                    "--env-kwargs", f"demos:'{small}'")  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    (saved,) = tmp_path.glob("qtopt/DGQL-BinGraspStateReplay-v0_1/*.zip")
+    model = zoo.ALGORITHMS["qtopt"].load(saved)
+    assert model.demo_ratio == 0.5 and model.num_demo_transitions == int(sum(load_demos(small).lengths))

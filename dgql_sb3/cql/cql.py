@@ -151,7 +151,7 @@ class CQLDQN(DemoLearnerMixin, DQN):
         self.logger.record("train/cql_penalty", float(np.mean(penalties)))
 
 
-class CQLQTOpt(DemoLearnerMixin, QTOpt):
+class CQLQTOpt(QTOpt):
     """QT-Opt with the CQL(H) penalty for ``Box`` actions, on demos plus online data.
 
     The logsumexp over actions is estimated with ``cql_samples`` uniform actions per state
@@ -176,7 +176,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
     Args:
         policy: QT-Opt policy (``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"``).
         env: the env (or its id); ``Box`` actions.
-        demos: demo set (or path) added to the replay buffer; ``None``: none.
+        demos: demo set (or path) added to the replay buffer; ``None``: none (with ``demo_ratio`` on a
+            curriculum env: its demos, as :class:`~dgql_sb3.qtopt.QTOpt`).
         cql_alpha: weight of the conservative penalty (0 is plain QT-Opt).
         cql_samples: uniform actions per state for the logsumexp.
         cql_greedy: also the CEM-greedy action of the online critic at each state (one more sample,
@@ -236,7 +237,6 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         _check_alpha(cql_alpha)
         if cql_samples < 1:
             raise ValueError(f"cql_samples must be >= 1, got {cql_samples}")
-        self.demos = demos
         self.cql_alpha = float(cql_alpha)
         self.cql_samples = int(cql_samples)
         if not isinstance(cql_greedy, bool):
@@ -246,10 +246,6 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
         if not isinstance(q_floor, bool):
             raise TypeError(f"q_floor must be True or False, got {q_floor!r}")
         self.q_floor = q_floor
-        self.demo_env_id = demo_env_id
-        self.demo_env_kwargs = demo_env_kwargs
-        self.demo_ratio = demo_ratio
-        buffer_class, buffer_kwargs = demo_mix_buffer(demo_ratio, replay_buffer_class, replay_buffer_kwargs)
         super().__init__(
             policy,
             env,
@@ -262,8 +258,8 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             action_noise=action_noise,
-            replay_buffer_class=buffer_class,
-            replay_buffer_kwargs=buffer_kwargs,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
             n_steps=n_steps,
             target_update_interval=target_update_interval,
@@ -279,12 +275,12 @@ class CQLQTOpt(DemoLearnerMixin, QTOpt):
             verbose=verbose,
             seed=seed,
             device=device,
+            demos=demos,
+            demo_env_id=demo_env_id,
+            demo_env_kwargs=demo_env_kwargs,
+            demo_ratio=demo_ratio,
             _init_setup_model=_init_setup_model,
         )
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self._demos_added = False
 
     def td_target(self, data: ReplayBufferSamples) -> th.Tensor:
         target = super().td_target(data)

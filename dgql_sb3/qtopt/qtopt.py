@@ -16,7 +16,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import LinearSchedule, get_parameters_by_name, polyak_update
 from torch.nn import functional as F
 
-from dgql_sb3.buffers import frame_once_buffer_class
+from dgql_envs.wrappers import DemoSource
+from dgql_sb3.buffers import DemoLearnerMixin, DemoTransitions, demo_mix_buffer, frame_once_buffer_class
 from dgql_sb3.qtopt.encoders import ShiftAugmentationMixin
 from dgql_sb3.qtopt.policies import (
     CnnPolicy,
@@ -34,7 +35,7 @@ _LOSSES = ("mse", "huber")
 EXPLORATION_MODES = ("uniform", "one_dimension")
 
 
-class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
+class QTOpt(ShiftAugmentationMixin, DemoLearnerMixin, OffPolicyAlgorithm):
     """QT-Opt: a Q(s, a) critic for ``Box`` actions, maximised over actions by the cross-entropy method.
 
     Paper: https://arxiv.org/abs/1806.10293 (section 4.2). The TD target is the clipped double-Q
@@ -78,6 +79,15 @@ class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
         verbose: 0 silent, 1 info, 2 debug.
         seed: random seed.
         device: torch device.
+        demos: a demo set (or path) whose replayed transitions join the replay buffer before learning;
+            ``None`` (default): none, unless ``demo_ratio`` is set on a curriculum env (below).
+        demo_env_id: env to replay ``demos`` in (``None``: the set's id).
+        demo_env_kwargs: its kwargs (``None``: the set's recorded kwargs).
+        demo_ratio: fraction of each batch drawn from the demos' transitions (a
+            :class:`~dgql_sb3.buffers.DemoMixReplayBuffer`, as RLPD); ``None`` (default): the demos, if any,
+            sit among the online data. Without ``demos`` the demos are the training env's curriculum's
+            (a ``...Replay-v0`` id: its ``demos``, replayed exactly in its own observation), so a DGQL
+            YAML entry asks for the mix with ``demo_ratio: 0.5`` alone.
         _init_setup_model: build the networks now.
 
     With image observations (an image ``Box`` or a ``Dict`` with one) and no ``replay_buffer_class``,
@@ -127,8 +137,19 @@ class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        demos: DemoSource | None = None,
+        demo_env_id: str | None = None,
+        demo_env_kwargs: dict[str, Any] | None = None,
+        demo_ratio: float | None = None,
         _init_setup_model: bool = True,
     ) -> None:
+        self.demos = demos
+        self.demo_env_id = demo_env_id
+        self.demo_env_kwargs = demo_env_kwargs
+        self.demo_ratio = demo_ratio
+        replay_buffer_class, replay_buffer_kwargs = demo_mix_buffer(
+            demo_ratio, replay_buffer_class, replay_buffer_kwargs
+        )
         if loss not in _LOSSES:
             raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
         if exploration_mode not in EXPLORATION_MODES:
@@ -184,6 +205,24 @@ class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
+    def _demo_source(self) -> tuple[DemoSource | DemoTransitions | None, str | None, dict[str, Any] | None]:
+        """``demos`` as given, else, with ``demo_ratio``, the training env's curriculum demos and replay env."""
+        if self.demos is not None or self.demo_ratio is None:
+            return super()._demo_source()
+        if self.env is None:
+            raise ValueError("demo_ratio without demos= takes the training env's demos: set an env first")
+        try:
+            names = ("demos", "demo_env_id", "demo_env_kwargs")
+            demos, env_id, env_kwargs = (self.env.get_attr(name)[0] for name in names)
+        except AttributeError as error:
+            raise ValueError(
+                f"demo_ratio={self.demo_ratio} without demos=... takes the demos of the training env's curriculum "
+                f"(a ...Replay-v0 id, or make_replay_env), and this env has none; pass demos=..."
+            ) from error
+        if self.demo_env_id is not None or self.demo_env_kwargs is not None:
+            return demos, self.demo_env_id, self.demo_env_kwargs
+        return demos, env_id, env_kwargs
+
     def _setup_model(self) -> None:
         # SB3 builds the replay buffer before the policy: a policy that cannot take these observations is
         # refused first, before the buffer's memory check could report a less useful problem
@@ -194,6 +233,7 @@ class QTOpt(ShiftAugmentationMixin, OffPolicyAlgorithm):
             self.replay_buffer_class, self.observation_space, self.optimize_memory_usage
         )
         super()._setup_model()
+        self._demos_added = False  # a fresh buffer (also after load): the demos go in at the next learn
         self._create_aliases()
         self._setup_augmentation()
         self.batch_norm_stats = get_parameters_by_name(self.q_net, ["running_"])
