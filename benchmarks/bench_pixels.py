@@ -147,13 +147,15 @@ def loop_speed(
 
 
 # -- 3. memory of a full pixel buffer --------------------------------------------------------------------
-def rss_bytes() -> int:
-    """This process's resident memory (``VmRSS`` of ``/proc/self/status``)."""
+def rss_bytes(field: str = "VmRSS") -> int:
+    """This process's resident memory, ``field`` of ``/proc/self/status``: ``VmRSS`` (all of it),
+    ``RssAnon`` (its private memory: arrays, the heap) or ``RssFile`` (pages of mapped files: the
+    shared libraries, which the kernel shares between processes and can drop and reread)."""
     with open("/proc/self/status") as handle:
         for line in handle:
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) * 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
+    raise RuntimeError(f"no {field} in /proc/self/status")
 
 
 def buffer_memory(transitions: int, seed: int = 0, demo_transitions: int = 0) -> dict[str, float]:
@@ -206,6 +208,8 @@ def buffer_memory(transitions: int, seed: int = 0, demo_transitions: int = 0) ->
         "side_frames": buffer.side_frame_count(),
         "buffer_rss": after - before,
         "total_rss": after,
+        "anon_rss": rss_bytes("RssAnon"),
+        "file_rss": rss_bytes("RssFile"),
         "frame_bytes": buffer.frame_bytes,
         "estimate": buffer.estimated_bytes() + (buffer.demo_buffer.estimated_bytes() if demo_transitions else 0),  # type: ignore[attr-defined]
     }
@@ -226,6 +230,10 @@ def print_memory(args: Args, memory: dict[str, float], mix: dict[str, float]) ->
         f"process RSS {memory['total_rss'] / 1e9:.2f} GB; SB3's ReplayBuffer stores two frames per "
         f"transition: {two_frames / 1e9:.2f} GB of frames"
     )
+    print(
+        f"process RSS {memory['total_rss'] / 1e9:.2f} GB = private (RssAnon) {memory['anon_rss'] / 1e9:.2f} GB "
+        f"+ mapped library pages (RssFile; torch's CUDA build most of them) {memory['file_rss'] / 1e9:.2f} GB"
+    )
     per_transition = memory["buffer_rss"] / memory["transitions"]
     print(f"bytes per transition: {per_transition:,.0f} (one frame: {memory['frame_bytes']:,})")
     both = mix["transitions"] + mix["demo_transitions"]
@@ -235,6 +243,15 @@ def print_memory(args: Args, memory: dict[str, float], mix: dict[str, float]) ->
         f"(estimate {mix['estimate'] / 1e9:.2f} GB), {mix['buffer_rss'] / both:,.0f} bytes per transition; "
         f"SB3's two frames a transition in both parts: {both * 2 * mix['frame_bytes'] / 1e9:.2f} GB of frames"
     )
+
+
+def print_memory_targets(args: Args, memory: dict[str, float]) -> None:
+    """The 3 GB target read three ways: the buffer alone, the process's private memory, all of the process."""
+    for label, key in (("buffer RSS", "buffer_rss"), ("process private RSS", "anon_rss"), ("process RSS", "total_rss")):
+        print(
+            f"{args.buffer_transitions:,}-transition pixel buffer, {label}: {memory[key] / 1e9:.2f} GB "
+            f"(target <= 3 GB: {'met' if memory[key] <= 3e9 else 'not met'})"
+        )
 
 
 def main() -> None:
@@ -255,6 +272,7 @@ def main() -> None:
     mix = buffer_memory(args.buffer_transitions, demo_transitions=DEMO_MIX_TRANSITIONS)
     if parsed.memory_only:
         print_memory(args, memory, mix)
+        print_memory_targets(args, memory)
         return
     image_entry = read_hyperparams("qtopt", IMAGE_ID)
     print(f"# recommended image entry (hyperparams/qtopt.yml {IMAGE_ID}): {model_kwargs(image_entry)}")
@@ -312,11 +330,7 @@ def main() -> None:
         f"image entries now / before: QT-Opt {qtopt_image['per_cpu_s'] / before_qtopt['per_cpu_s']:.2f}x, "
         f"DGQL {dgql_image['per_cpu_s'] / before_dgql['per_cpu_s']:.2f}x"
     )
-    fits = memory["total_rss"] <= 3e9
-    print(
-        f"{args.buffer_transitions:,}-transition pixel buffer: process RSS {memory['total_rss'] / 1e9:.2f} GB "
-        f"(target <= 3 GB: {'met' if fits else 'not met'})"
-    )
+    print_memory_targets(args, memory)
     print(f"# load average at the end: {os.getloadavg()}")
 
 
