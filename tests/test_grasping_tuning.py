@@ -246,3 +246,18 @@ def test_a_dgql_variant_with_a_demo_ratio_trains_on_the_demos_too(tmp_path: Path
     assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
     model = CQLQTOpt.load(folder / "models" / "dgql__demos100__seed0.zip", device="cpu")
     assert model.cql_alpha == 0.0 and model.demo_ratio == 0.5
+
+
+def test_a_guide_whose_learner_has_a_demo_ratio_trains_on_the_demos_too(tmp_path: Path) -> None:
+    """``--set learner.demo_ratio=...``: the guide's QT-Opt draws that share of each batch from the demos."""
+    from dgql_sb3 import QTOpt
+
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "learner-mix",
+                          "--set", "learner.demo_ratio=0.5", "--scenes", "2", "--save-models"])  # fmt: skip
+    folder = tmp_path / "guide" / "learner-mix"
+    result = json.loads((folder / "jobs" / "guide__demos100__seed0.json").read_text())
+    assert result["hyperparams"][f"qtopt.yml {QUICK.plain_id}"]["demo_ratio"] == 0.5
+    assert result["replay_steps"] > 0  # the guide still rolled out
+    assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
+    model = QTOpt.load(folder / "models" / "guide__demos100__seed0.zip", device="cpu")
+    assert model.demo_ratio == 0.5 and model.num_demo_transitions > 0

@@ -214,7 +214,9 @@ def run_job(job: Job, preset: Preset, out: Path, bar_position: int | None = None
     ``on_checkpoint`` is called with each checkpoint's folder once it is written.
 
     A DGQL entry with ``demo_ratio`` trains :class:`~dgql_sb3.CQLQTOpt` (``cql_alpha`` 0 unless the entry sets
-    it: plain QT-Opt) on the curriculum env with that share of each batch from the demos' transitions.
+    it: plain QT-Opt) on the curriculum env with that share of each batch from the demos' transitions; a
+    guide whose learner entry has ``demo_ratio`` (``--set learner.demo_ratio=...`` in tuning) gets the same mix
+    (:class:`~dgql_sb3.QTOpt`'s ``demos``).
 
     The demos' replayed transitions are cached (:mod:`dgql_sb3.demo_cache`) in ``demo_cache``, by default
     ``$DGQL_DEMO_CACHE`` where it is set (``off``: no cache), else ``out/jobs/.demos/transitions/``.
@@ -291,6 +293,8 @@ def _run_job(job: Job, preset: Preset, out: Path, bar_position: int | None, save
                 env_kwargs["guide_normalization"] = str(guide_statistics)
             if "num_stages" in guided_entry.get("env_kwargs", {}):
                 env_kwargs["num_stages"] = guided_entry["env_kwargs"]["num_stages"]
+            if "demo_ratio" in entry:  # the learner's batches draw that share from the demos' transitions too
+                entry = {**entry, "demos": str(demos), "demo_env_id": preset.plain_id, "demo_env_kwargs": observation}
             env_id, algo_cls = "DGQL/Guided-v0", QTOpt
         elif job.method in ("dgql", "sac"):
             entry = hyperparams(preset, "qtopt" if job.method == "dgql" else "sac_dgql", preset.replay_id, folder)
