@@ -100,9 +100,17 @@ DGQL/BinGraspReplay-v0:
 # K = 25 stages (the shipped demos have 20-28 steps: about one demo step per stage), start reuse
 # (64 pooled replay end states per stage, one reset in ten replays afresh), evaluations every
 # 500 policy steps. CurriculumCallback's eval env is rebuilt from this id and kwargs (same reuse).
+# Issue 43's three levers (2026-12-25; docs/results/curriculum_levers.md, "The three at the full budget"):
+# half of each batch from the demos' transitions (demo_ratio, RLPD's mix; the paper's DGQL only replays
+# them), stage checks from training episodes (no evaluation episodes until the true start) and a thorough
+# greedy CEM (256 samples, 16 elites, 3 iterations; training's exploration keeps 64 / 6 / 2). On 200
+# validation scenes, seeds 0-2: 0.87 / 0.85 / 0.80 against the entry before's 0.83 / 0.755 / 0.73
+# (rule: above 0.818), the first 20-scene check at 0.8 at 140k / 135k / 255k env steps (before: 290k-310k).
 DGQL/BinGraspStateReplay-v0:
   <<: *bingrasp-state
   n_envs: 1
+  policy_kwargs: "dict(net_arch=[64, 64], greedy_cem=(256, 16, 3))"
+  demo_ratio: 0.5
   env_kwargs:
     object_centric: true
     num_stages: 25
@@ -117,6 +125,7 @@ DGQL/BinGraspStateReplay-v0:
         # At stage 0 (the true start) the evaluations only log: every 5000 policy steps, not 500.
         # At 500, ~37% of a 400k-env-step budget after the curriculum went to them (docs/grasping/README.md).
         final_stage_eval_freq: 5000
+        stage_check: training
 
 # The BC guide's curriculum (JSRL, paper A.2; the grasping suite's "guide", on the state and the image
 # task alike): QT-Opt on DGQL/Guided-v0, whose inner env, guide and observation the suite passes, with
