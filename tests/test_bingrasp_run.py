@@ -41,13 +41,14 @@ def test_a_short_run_writes_its_record_plot_and_model(tmp_path, capsys):
                       "--cem", "16,4,2", "--held-out", "1", "--by-object"])  # fmt: skip
     printed = capsys.readouterr().out
     assert "Q(terminate)" in printed and "success: greedy" in printed
-    assert "success: greedy, CEM (16, 4, 2) (model's (64, 6, 2))" in printed
+    own = tuple(entry["policy_kwargs"].get("greedy_cem", (64, 6, 2)))  # the greedy search, else training's CEM
+    assert f"success: greedy, CEM (16, 4, 2) (model's {own})" in printed
     # One row for the one start's object follows each split (the stage's starts, then the true start's).
     at_stage, at_true_start = printed.split("true start by the object under the gripper")
     assert "by the object under the gripper" in at_stage
     assert sum(f"    {spec.name} " in at_stage for spec in OBJECT_SPECS) == 1
     assert sum(f"    {spec.name} " in at_true_start for spec in OBJECT_SPECS) == 1
-    assert "true start, 1 held-out scenes from seed 1,000,000, CEM (64, 6, 2)" in printed
+    assert f"true start, 1 held-out scenes from seed 1,000,000, CEM {own}" in printed
     assert "held-out scenes from seed 1,000,000, CEM (16, 4, 2)" in printed
     with pytest.raises(SystemExit):
         stage_probe.main([str(out.with_suffix(".zip")), "--stage", "14", "--cem", "4,8,2"])  # more elites than samples
@@ -117,7 +118,8 @@ def test_a_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
                                  "buffer": True}]  # fmt: skip
     # Without the (uncommitted) buffer, as in a fresh clone: it goes on and says so.
     out.with_suffix(".buffer.pkl").unlink()
-    bingrasp_run.main([*first[2:], "--minutes", "0.3", "--resume"])
+    # --minutes counts every sitting's: past what the first two took, whatever this machine's speed
+    bingrasp_run.main([*first[2:], "--minutes", f"{after['wall_s'] / 60 + 0.1:.3f}", "--resume"])
     last = json.loads(out.with_suffix(".json").read_text())
     assert last["resumes"][-1]["buffer"] is False and last["policy_steps"] > after["policy_steps"]
 

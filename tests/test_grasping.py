@@ -122,8 +122,9 @@ def test_jobs_replay_a_demo_set_once_and_a_loaded_set_trains_the_same(suite: Pat
                                                                         monkeypatch) -> None:  # fmt: skip
     records = {path.stem: json.loads(path.read_text()) for path in (suite / "jobs").glob("*.json")}
     used = [record["demo_cache"] for record in records.values() if "demo_cache" in record]
+    # The methods with the demos' transitions in a buffer (DGQL's entry has demo_ratio: the mix in its batches).
     assert {record["method"] for name, record in records.items() if "demo_cache" in record} <= {"bc", "awac",
-                                                                                                 "cql", "guide"}
+                                                                                                 "cql", "guide", "dgql"}
     stored = list((suite / "jobs" / ".demos" / "transitions").glob("*.npz"))
     assert stored and sum(use["stored"] for use in used) >= len(stored)  # two workers may both store a set
     assert sum(use["loaded"] for use in used) >= 1
@@ -156,7 +157,12 @@ def test_accounting_counts_replayed_guide_and_evaluation_steps(suite: Path) -> N
             assert QUICK.budget <= run["env_steps"] < QUICK.budget + 150  # stops at the budget (one reset over)
     for method in ("dgql", "guide", "sac"):  # curriculum methods: replay (guide) and evaluation steps charged
         run = runs[(method, "demos100")]
-        assert run["replay_steps"] > 0 and run["eval_steps"] > 0 and run["policy_steps"] < QUICK.budget
+        entry = grasping.hyperparams(QUICK, *{"dgql": ("qtopt", QUICK.replay_id), "sac": ("sac_dgql", QUICK.replay_id),
+                                              "guide": ("qtopt", "DGQL/Guided-v0")}[method])  # fmt: skip
+        # Checks from training episodes cost no env steps (DGQL's entry); greedy evaluation episodes are charged.
+        by_training = entry["callback"][0]["dgql_sb3.callbacks.CurriculumCallback"].get("stage_check") == "training"
+        assert run["replay_steps"] > 0 and run["policy_steps"] < QUICK.budget
+        assert (run["eval_steps"] == 0) if by_training else (run["eval_steps"] > 0)
         num_stages = grasping.hyperparams(QUICK, "qtopt", QUICK.replay_id)["env_kwargs"]["num_stages"]
         assert run["stage_curve"] and all(0 <= stage < num_stages for _steps, stage, _success in run["stage_curve"])
     for method in ("qtopt", "cql", "awac"):  # no replay; scenes100 resets to demo scenes without replaying
