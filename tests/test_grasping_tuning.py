@@ -234,17 +234,23 @@ def test_an_observation_variant_changes_what_every_method_sees() -> None:
             assert entry["env_kwargs"]["proprioception"] is True
 
 
+def _demo_mix_job(tmp_path: Path, method: str, item: str, entry_id: str) -> Path:
+    """A quick variant of ``method`` with the ``--set`` ``item`` (a demo ratio of 0.5), its record checked: its model."""
+    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", method, "--variant", "demo-mix",
+                          "--set", item, "--scenes", "2", "--save-models"])  # fmt: skip
+    folder = tmp_path / method / "demo-mix"
+    result = json.loads((folder / "jobs" / f"{method}__demos100__seed0.json").read_text())
+    assert result["hyperparams"][f"qtopt.yml {entry_id}"]["demo_ratio"] == 0.5
+    assert result["replay_steps"] > 0  # still the curriculum's replays (the guide's roll-outs)
+    assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
+    return folder / "models" / f"{method}__demos100__seed0.zip"
+
+
 def test_a_dgql_variant_with_a_demo_ratio_trains_on_the_demos_too(tmp_path: Path) -> None:
     from dgql_sb3 import CQLQTOpt
 
-    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "dgql", "--variant", "demo-mix",
-                          "--set", "demo_ratio=0.5", "--scenes", "2", "--save-models"])  # fmt: skip
-    folder = tmp_path / "dgql" / "demo-mix"
-    result = json.loads((folder / "jobs" / "dgql__demos100__seed0.json").read_text())
-    assert result["hyperparams"][f"qtopt.yml {QUICK.replay_id}"]["demo_ratio"] == 0.5
-    assert result["replay_steps"] > 0  # still the curriculum's replays
-    assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
-    model = CQLQTOpt.load(folder / "models" / "dgql__demos100__seed0.zip", device="cpu")
+    path = _demo_mix_job(tmp_path, "dgql", "demo_ratio=0.5", QUICK.replay_id)
+    model = CQLQTOpt.load(path, device="cpu")
     assert model.cql_alpha == 0.0 and model.demo_ratio == 0.5
 
 
@@ -252,12 +258,6 @@ def test_a_guide_whose_learner_has_a_demo_ratio_trains_on_the_demos_too(tmp_path
     """``--set learner.demo_ratio=...``: the guide's QT-Opt draws that share of each batch from the demos."""
     from dgql_sb3 import QTOpt
 
-    grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", "guide", "--variant", "learner-mix",
-                          "--set", "learner.demo_ratio=0.5", "--scenes", "2", "--save-models"])  # fmt: skip
-    folder = tmp_path / "guide" / "learner-mix"
-    result = json.loads((folder / "jobs" / "guide__demos100__seed0.json").read_text())
-    assert result["hyperparams"][f"qtopt.yml {QUICK.plain_id}"]["demo_ratio"] == 0.5
-    assert result["replay_steps"] > 0  # the guide still rolled out
-    assert result["demo_cache"]["stored"] == 1  # the demos were replayed into observations once, for the buffer
-    model = QTOpt.load(folder / "models" / "guide__demos100__seed0.zip", device="cpu")
+    path = _demo_mix_job(tmp_path, "guide", "learner.demo_ratio=0.5", QUICK.plain_id)
+    model = QTOpt.load(path, device="cpu")
     assert model.demo_ratio == 0.5 and model.num_demo_transitions > 0
