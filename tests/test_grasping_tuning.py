@@ -235,7 +235,7 @@ def test_an_observation_variant_changes_what_every_method_sees() -> None:
 
 
 def _demo_mix_job(tmp_path: Path, method: str, item: str, entry_id: str) -> Path:
-    """A quick variant of ``method`` with the ``--set`` ``item`` (a demo ratio of 0.5), its record checked: its model."""
+    """A quick variant of ``method`` with the ``--set`` ``item`` (demo ratio 0.5), its record checked: its model."""
     grasping_tuning.main(["--quick", "--out", str(tmp_path), "--method", method, "--variant", "demo-mix",
                           "--set", item, "--scenes", "2", "--save-models"])  # fmt: skip
     folder = tmp_path / method / "demo-mix"
